@@ -1,0 +1,345 @@
+"""Visual-motor Jacobian estimators: LS / Huber / Tukey IRLS over one neighbourhood, Broyden.
+
+The local model of one neighbourhood around a query ``q0`` is affine,
+``y ≈ y0 + J (q − q0)``, fitted point by point: the two rows (u, v) of an image
+point share one robust weight per neighbour, and a residual is the pixel distance
+between a neighbour's reading of the point and the model's.
+
+Kernels take one neighbourhood and are batched with ``jax.vmap``; none is jitted.
+
+Shapes: ``K`` neighbours, ``m = nq + 1`` parameters per coordinate (intercept and
+one slope per joint), ``S`` random minimal subsets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+ESTIMATORS = ("ls", "huber", "tukey")
+HUBER_C = 2.0  # pixel-distance residual in units of the scale; ~95% efficiency for 2-D Gaussian
+TUKEY_C = 4.685  # Tukey biweight cut-off in units of the scale
+RAYLEIGH_MEDIAN = 1.1774100225154747  # median of |r|/sigma for a 2-D Gaussian residual (sqrt(2 ln 2))
+
+
+# ----------------------------------------------------------------------------------- Broyden
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class BroydenState:
+    """State of a Broyden-updated Jacobian.
+
+    Attributes:
+      J:         current estimate                                   (ny, nq)
+      count:     number of updates that changed at least one row     ()
+      accepted:  rows changed by the last update                     (ny,)
+    """
+
+    J: jax.Array
+    count: jax.Array
+    accepted: jax.Array
+
+    def replace(self, **kw) -> "BroydenState":
+        return dataclasses.replace(self, **kw)
+
+
+class Broyden(NamedTuple):
+    """An Optax-style ``(init, update)`` pair for a rank-one secant-updated Jacobian."""
+
+    init: Callable[[jax.Array], BroydenState]
+    update: Callable[[BroydenState, jax.Array, jax.Array], BroydenState]
+
+
+def broyden(alpha: float = 1.0, min_step: float = 1e-6, max_innovation: float = float("inf")) -> Broyden:
+    """Broyden's rank-one update ``J ← J + α (Δy − J Δq) Δqᵀ / (Δqᵀ Δq)`` with guards.
+
+    Guards, applied per image point (its two rows together):
+      * ``‖Δq‖ < min_step``: nothing is updated (the secant is noise).
+      * a NaN in a point's ``Δy`` (reading not delivered): that point's rows keep their value.
+      * an outlier innovation, ``‖(Δy − J Δq)_point‖ > max_innovation`` pixels: that point's
+        rows keep their value. ``inf`` (default) disables the guard.
+    With ``α = 1`` and no guard triggered, the updated ``J`` satisfies ``J Δq = Δy`` exactly
+    (up to rounding).
+
+    Args:
+      alpha:          step of the update, in (0, 1]
+      min_step:       smallest joint motion ‖Δq‖ (rad) that updates the estimate
+      max_innovation: largest per-point innovation (pixels) accepted as an inlier
+
+    Returns:
+      ``Broyden(init, update)``: ``init(J0 (ny, nq)) -> state`` and
+      ``update(state, dq (nq,), dy (ny,)) -> state``; both are pure and jittable,
+      batch them with ``jax.vmap``.
+
+    References:
+      C. G. Broyden, Math. Comp. 1965; M. Jägersand, O. Fuentes, R. Nelson, ICRA 1997.
+    """
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"broyden alpha must lie in (0, 1], got {alpha}")
+    if min_step < 0.0:
+        raise ValueError(f"broyden min_step must be >= 0, got {min_step}")
+    if not max_innovation > 0.0:
+        raise ValueError(f"broyden max_innovation must be > 0, got {max_innovation}")
+
+    def init(J0: jax.Array) -> BroydenState:
+        J0 = jnp.asarray(J0)
+        if J0.ndim != 2 or J0.shape[0] % 2:
+            raise ValueError(f"broyden init expects J0 of shape (ny, nq) with even ny, got {J0.shape}")
+        return BroydenState(J0, jnp.zeros((), jnp.int32), jnp.zeros(J0.shape[0], bool))
+
+    def update(state: BroydenState, dq: jax.Array, dy: jax.Array) -> BroydenState:
+        J = state.J
+        ny, nq = J.shape
+        if dq.shape != (nq,) or dy.shape != (ny,):
+            raise ValueError(f"broyden update expects dq ({nq},) and dy ({ny},), got {dq.shape} and {dy.shape}")
+        dq = dq.astype(J.dtype)
+        step2 = jnp.dot(dq, dq)
+        moved = step2 >= min_step**2
+        innovation = dy - J @ dq  # (ny,)
+        pair_ok = jnp.all(jnp.isfinite(innovation).reshape(-1, 2), axis=1)
+        pair_norm = jnp.linalg.norm(jnp.where(jnp.isfinite(innovation), innovation, 0.0).reshape(-1, 2), axis=1)
+        pair_ok = pair_ok & (pair_norm <= max_innovation) & moved
+        rows = jnp.repeat(pair_ok, 2)
+        innovation = jnp.where(rows, innovation, 0.0)
+        J_new = J + alpha * jnp.outer(innovation, dq) / jnp.where(moved, step2, 1.0)
+        return BroydenState(J_new, state.count + jnp.any(rows).astype(jnp.int32), rows)
+
+    return Broyden(init, update)
+
+
+# ------------------------------------------------------------------------- robust regression
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Fit:
+    """A local affine fit ``y ≈ y0 + J (q − q0)`` of one neighbourhood; all fields finite.
+
+    Attributes:
+      J:         Jacobian estimate, zero rows where not ``point_ok``     (ny, nq)
+      y0:        fitted reading at the query ``q0``                      (ny,)
+      weights:   robust weight of each neighbour for each point, in [0,1] (K, npts)
+      u:         standardised residual ‖r‖/scale (large where invalid)   (K, npts)
+      scale:     robust residual scale per point, pixels                 (npts,)
+      cond:      condition number of the neighbourhood's joint motions   ()
+      point_ok:  the point has >= nq + 1 neighbours with a valid reading (npts,)
+      n_valid:   neighbours with a valid reading of the point            (npts,)
+    """
+
+    J: jax.Array
+    y0: jax.Array
+    weights: jax.Array
+    u: jax.Array
+    scale: jax.Array
+    cond: jax.Array
+    point_ok: jax.Array
+    n_valid: jax.Array
+
+
+def fit(
+    key: jax.Array | None,
+    dq: jax.Array,
+    y: jax.Array,
+    valid: jax.Array,
+    *,
+    estimator: str = "tukey",
+    n_subsets: int = 32,
+    n_iter: int = 8,
+    min_scale: float = 1e-3,
+) -> Fit:
+    """Fits ``y ≈ y0 + J dq`` to one neighbourhood by LS, or Huber / Tukey IRLS.
+
+    Huber and Tukey start from the best of ``n_subsets`` random minimal subsets (``nq + 1``
+    neighbours with a valid reading, drawn per point) by median residual (LMedS), then run
+    ``n_iter`` IRLS steps, each with a fresh MAD scale of the residual norms. LS weighs every
+    valid reading equally. Invalid readings (NaN, or ``valid`` False) never enter a fit.
+
+    Args:
+      key:       PRNG key for the minimal subsets (unused, may be None, for "ls")
+      dq:        neighbours' joint offsets ``q_k − q0``, rad               (K, nq)
+      y:         neighbours' readings, NaN where not delivered, pixels    (K, ny)
+      valid:     the neighbour is real (found, within radius)             (K,)
+      estimator: "ls", "huber" or "tukey"
+      n_subsets: random minimal subsets tried for the high-breakdown start
+      n_iter:    IRLS iterations
+      min_scale: floor of the residual scale, pixels (noise-free data)
+
+    Returns:
+      ``Fit``; batch over neighbourhoods with ``jax.vmap``.
+
+    References:
+      A. Shademan, A.-M. Farahmand, M. Jägersand, ICRA 2010; P. J. Rousseeuw, JASA 1984 (LMedS).
+    """
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {estimator!r}; expected one of {ESTIMATORS}")
+    K, nq = dq.shape
+    if y.ndim != 2 or y.shape[0] != K or y.shape[1] % 2 or valid.shape != (K,):
+        raise ValueError(f"fit expects dq (K, nq), y (K, ny) with even ny, valid (K,); got {dq.shape}, {y.shape}, {valid.shape}")
+    if estimator != "ls" and key is None:
+        raise ValueError(f"estimator {estimator!r} needs a PRNG key for its minimal subsets")
+    ny = y.shape[1]
+    npts, m = ny // 2, nq + 1
+    dtype = jnp.result_type(dq.dtype, y.dtype, jnp.float32)
+    dq, y = dq.astype(dtype), y.astype(dtype)
+
+    yp = y.reshape(K, npts, 2)
+    pvalid = valid[:, None] & jnp.all(jnp.isfinite(yp), axis=-1) & jnp.all(jnp.isfinite(dq), axis=-1)[:, None]
+    yp = jnp.where(pvalid[..., None], yp, 0.0)
+    nbr = valid & jnp.all(jnp.isfinite(dq), axis=-1)
+    dq = jnp.where(nbr[:, None], dq, 0.0)
+    n_valid = pvalid.sum(0)  # (npts,)
+    point_ok = n_valid >= m
+
+    # Scale the joint offsets to unit RMS so that the normal equations are well scaled.
+    s = jnp.sqrt(jnp.sum(dq**2) / jnp.maximum(nbr.sum() * nq, 1)) + jnp.asarray(1e-12, dtype)
+    X = jnp.concatenate([jnp.ones((K, 1), dtype), dq / s], axis=1)  # (K, m)
+    w_valid = pvalid.T.astype(dtype)  # (npts, K)
+
+    def residuals(theta):  # theta (npts, m, 2) -> pixel distances (npts, K)
+        pred = jnp.einsum("ki,pic->pkc", X, theta)
+        return jnp.linalg.norm(pred - jnp.swapaxes(yp, 0, 1), axis=-1)
+
+    def mad_scale(r, mask):
+        n = mask.sum(-1)
+        med = _masked_median(r, mask)
+        corr = 1.0 + 5.0 / jnp.maximum(n - m, 1)
+        return jnp.maximum(jnp.where(n > 0, med, 0.0) * corr / RAYLEIGH_MEDIAN, min_scale)
+
+    theta = _wls(X, yp, w_valid)
+    if estimator != "ls":
+        theta = _lmeds_start(key, X, yp, pvalid, n_subsets)
+        weight_fn = _huber if estimator == "huber" else _tukey
+        mask = pvalid.T
+
+        def step(_, theta):
+            r = residuals(theta)
+            w = weight_fn(r / mad_scale(r, mask)[:, None]) * w_valid
+            enough = jnp.sum(w > 1e-6, axis=-1) >= m
+            return jnp.where(enough[:, None, None], _wls(X, yp, w), theta)
+
+        theta = jax.lax.fori_loop(0, n_iter, step, theta)
+
+    r = residuals(theta)
+    scale = mad_scale(r, pvalid.T)
+    u = jnp.where(pvalid.T, r / scale[:, None], jnp.inf).T  # (K, npts)
+    if estimator == "ls":
+        weights = pvalid.astype(dtype)
+    else:
+        weights = jnp.where(pvalid, (_huber if estimator == "huber" else _tukey)(jnp.where(pvalid, u, 0.0)), 0.0)
+    u = jnp.minimum(u, 1e30)
+
+    theta = jnp.where(point_ok[:, None, None], theta, 0.0)
+    y0 = theta[:, 0, :].reshape(ny)
+    J = (jnp.swapaxes(theta[:, 1:, :], 1, 2) / s).reshape(ny, nq)
+
+    xc = (X[:, 1:] - jnp.sum(X[:, 1:] * nbr[:, None], 0) / jnp.maximum(nbr.sum(), 1)) * nbr[:, None]
+    ev = jnp.linalg.eigvalsh(xc.T @ xc)
+    cond = jnp.sqrt(ev[-1] / jnp.maximum(ev[0], 1e-12 * ev[-1] + 1e-30))
+    cond = jnp.where(nbr.sum() > nq, jnp.minimum(cond, 1e8), 1e8)
+    return Fit(J, y0, weights, u, scale, cond, point_ok, n_valid)
+
+
+def fit_ls(dq: jax.Array, y: jax.Array, valid: jax.Array, **kw) -> Fit:
+    """Least-squares fit of one neighbourhood (the baseline); see ``fit``."""
+    return fit(None, dq, y, valid, estimator="ls", **kw)
+
+
+def fit_huber(key: jax.Array, dq: jax.Array, y: jax.Array, valid: jax.Array, **kw) -> Fit:
+    """Huber M-estimate of one neighbourhood by IRLS from an LMedS start; see ``fit``."""
+    return fit(key, dq, y, valid, estimator="huber", **kw)
+
+
+def fit_tukey(key: jax.Array, dq: jax.Array, y: jax.Array, valid: jax.Array, **kw) -> Fit:
+    """Tukey biweight M-estimate of one neighbourhood by IRLS from an LMedS start; see ``fit``."""
+    return fit(key, dq, y, valid, estimator="tukey", **kw)
+
+
+# ----------------------------------------------------------------------------------- helpers
+
+
+def _huber(u):
+    return jnp.where(u <= HUBER_C, 1.0, HUBER_C / jnp.maximum(u, HUBER_C))
+
+
+def _tukey(u):
+    return jnp.where(u < TUKEY_C, (1.0 - (u / TUKEY_C) ** 2) ** 2, 0.0)
+
+
+def _masked_median(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Median of ``x`` over its last axis where ``mask``; +inf where the mask is empty."""
+    n = mask.sum(-1)
+    xs = jnp.sort(jnp.where(mask, x, jnp.inf), axis=-1)
+    lo = jnp.take_along_axis(xs, jnp.maximum((n - 1) // 2, 0)[..., None], axis=-1)[..., 0]
+    hi = jnp.take_along_axis(xs, jnp.maximum(n // 2, 0)[..., None], axis=-1)[..., 0]
+    return jnp.where(n > 0, 0.5 * (lo + hi), jnp.inf)
+
+
+def _spd_solve(G: jax.Array, b: jax.Array) -> jax.Array:
+    """Solves ``G x = b`` for small SPD ``G`` (..., m, m), ``b`` (..., m, r) by unrolled Cholesky."""
+    m = G.shape[-1]
+    L = [[None] * m for _ in range(m)]
+    for j in range(m):
+        d = G[..., j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros_like(G[..., 0, 0]))
+        d = jnp.sqrt(jnp.maximum(d, 1e-30))
+        L[j][j] = d
+        for i in range(j + 1, m):
+            off = G[..., i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(d))
+            L[i][j] = off / d
+    z = []
+    for i in range(m):
+        acc = b[..., i, :] - sum((L[i][k][..., None] * z[k] for k in range(i)), jnp.zeros_like(b[..., 0, :]))
+        z.append(acc / L[i][i][..., None])
+    x = [None] * m
+    for i in reversed(range(m)):
+        acc = z[i] - sum((L[k][i][..., None] * x[k] for k in range(i + 1, m)), jnp.zeros_like(z[i]))
+        x[i] = acc / L[i][i][..., None]
+    return jnp.stack(x, axis=-2)
+
+
+def _ridge(G: jax.Array) -> jax.Array:
+    m = G.shape[-1]
+    lam = 1e-6 * jnp.trace(G, axis1=-2, axis2=-1) / m + 1e-9
+    return G + lam[..., None, None] * jnp.eye(m, dtype=G.dtype)
+
+
+def _wls(X: jax.Array, yp: jax.Array, w: jax.Array) -> jax.Array:
+    """Per-point weighted LS: X (K, m), yp (K, npts, 2), w (npts, K) -> theta (npts, m, 2)."""
+    G = jnp.einsum("pk,ki,kj->pij", w, X, X)
+    b = jnp.einsum("pk,ki,kpc->pic", w, X, yp)
+    return _spd_solve(_ridge(G), b)
+
+
+def _lmeds_start(key, X, yp, pvalid, n_subsets):
+    """Best of ``n_subsets`` exact fits to random minimal subsets, per point, by median residual."""
+    K, m = X.shape
+    npts = yp.shape[1]
+    perm = jnp.argsort(~pvalid.T, axis=-1, stable=True)  # (npts, K): valid neighbours first
+    n = pvalid.sum(0)  # (npts,)
+    uni = jax.random.uniform(key, (n_subsets, m))
+    chosen = []
+    for j in range(m):  # uniform subsets without replacement among the n valid ones
+        r = jnp.floor(uni[:, j, None] * jnp.maximum(n - j, 1)).astype(jnp.int32)
+        r = jnp.minimum(r, jnp.maximum(n - j - 1, 0))
+        if chosen:
+            srt = jnp.sort(jnp.stack(chosen, -1), axis=-1)
+            for i in range(j):
+                r = r + (r >= srt[..., i])
+        chosen.append(r)
+    pos = jnp.minimum(jnp.stack(chosen, -1), K - 1)  # (S, npts, m)
+    idx = jnp.take_along_axis(jnp.broadcast_to(perm, (n_subsets, npts, K)), pos, axis=-1)
+    Xs = X[idx]  # (S, npts, m, m)
+    Ys = yp[idx, jnp.arange(npts)[None, :, None]]  # (S, npts, m, 2)
+    G = jnp.einsum("spki,spkj->spij", Xs, Xs)
+    theta = _spd_solve(_ridge(G), jnp.einsum("spki,spkc->spic", Xs, Ys))  # (S, npts, m, 2)
+    pred = jnp.einsum("ki,spic->spkc", X, theta)
+    r = jnp.linalg.norm(pred - jnp.swapaxes(yp, 0, 1)[None], axis=-1)  # (S, npts, K)
+    score = _masked_median(r, jnp.broadcast_to(pvalid.T, r.shape))
+    best = jnp.argmin(jnp.where(jnp.isfinite(score), score, jnp.inf), axis=0)  # (npts,)
+    return jnp.take_along_axis(theta, best[None, :, None, None], axis=0)[0]
+
+
+__all__ = ["ESTIMATORS", "Broyden", "BroydenState", "Fit", "broyden", "fit", "fit_huber", "fit_ls", "fit_tukey"]
