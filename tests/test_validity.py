@@ -1,0 +1,251 @@
+"""vmrrt.validity against the float64 loop reference, named edge cases, edges, compilation.
+
+The ground-truth test against the simulated world lives in test_validity_world.py.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import reference_validity as ref
+
+from vmrrt import validity
+from vmrrt.types import Reason, Spec
+from vmrrt.validity import UNBOUNDED, UNDECIDED_PX, check_edges, check_points, edge_points
+
+SPEC = Spec(q_low=(-2.6, -2.0, -2.8, -0.9), q_high=(2.6, 2.0, 2.8, 3.1), image_size=(640, 480), ntarget=4, nobstacle=8)
+_PX_TOL = 1e-3  # float32 pixel coordinates < 1e3 (the issue's bar for the signed distance)
+_RAD_TOL = 1e-6  # float32 angles of a few rad
+_SIG_RTOL = 1e-3  # float32 eigvalsh of J^T J: sigma_min^2 loses ~cond^2 * eps relative precision
+
+
+def _random_points(rng, n, spec=SPEC, nan_rate=0.1):
+    """n visual-motor points spread over and slightly beyond limits and image, some readings missing."""
+    lo, hi = spec.limits
+    q = rng.uniform(lo - 0.2, hi + 0.2, size=(n, spec.nq))
+    w, h = spec.image_size
+    centre = rng.uniform([-40, -40], [w + 40, h + 40], size=(n, 1, 2))
+    t = centre + rng.uniform(10, 60, (n, 1, 1)) * rng.normal(size=(n, spec.ntarget, 2))
+    o = centre + rng.normal(0, 120, (n, 1, 2)) + rng.uniform(10, 90, (n, 1, 1)) * rng.normal(size=(n, spec.nobstacle, 2))
+    pts = np.concatenate([t, o], axis=1)
+    pts[rng.random(pts.shape[:2]) < nan_rate] = np.nan
+    return q, pts.reshape(n, spec.ny)
+
+
+def _near_threshold(r, margin_px, margin_rad, min_singular):
+    return (
+        abs(r["joint_margin"] - margin_rad) < 1e-4
+        or abs(r["fov_margin"] - margin_px) < 1e-2
+        or abs(r["occlusion_margin"] - margin_px) < 1e-2
+        or abs(r["singular_margin"] - min_singular) < 1e-2
+    )
+
+
+@pytest.mark.parametrize("with_J", [False, True])
+def test_check_points_matches_reference(with_J):
+    rng = np.random.default_rng(0)
+    q, y = _random_points(rng, 400)
+    J = rng.normal(0, 50, size=(400, SPEC.ny, SPEC.nq)) if with_J else None
+    if with_J:
+        J[::5, :, 0] *= 1e-3  # make some nearly singular
+        J[3, 0, 0] = np.nan
+    got = jax.tree.map(np.asarray, check_points(SPEC, q, y, J=J, margin_px=5.0, margin_rad=0.05, min_singular=1.0))
+    n_reasons = np.zeros(6, int)
+    for k in range(len(q)):
+        r = ref.check_point(SPEC, q[k], y[k], None if J is None else J[k], 5.0, 0.05, 1.0)
+        assert got.joint_margin[k] == pytest.approx(r["joint_margin"], abs=_RAD_TOL)
+        assert got.fov_margin[k] == pytest.approx(r["fov_margin"], abs=_PX_TOL)
+        assert got.occlusion_margin[k] == pytest.approx(r["occlusion_margin"], abs=_PX_TOL)
+        assert got.singular_margin[k] == pytest.approx(r["singular_margin"], rel=_SIG_RTOL, abs=1e-4)
+        assert got.n_obstacle[k] == r["n_obstacle"]
+        if not _near_threshold(r, 5.0, 0.05, 1.0):
+            assert got.reasons[k] == r["reasons"], f"point {k}: {Reason.describe(got.reasons[k])} vs {Reason.describe(r['reasons'])}"
+            assert got.valid[k] == r["valid"]
+        n_reasons += [(r["reasons"] >> b) & 1 for b in range(6)]
+    for field in ("joint_margin", "fov_margin", "occlusion_margin", "singular_margin"):
+        assert np.all(np.isfinite(getattr(got, field))), field
+    # Every reason bit the kernel sets was exercised (OUTLIER is the planner's), and some points are free.
+    assert np.all(n_reasons[:4] > 10) and (n_reasons[4] > 10) == with_J
+    assert 0 < got.valid.sum() < len(q)
+
+
+def _single(pts_t, pts_o, q=None, spec=SPEC):
+    """One point (q (1, nq), y (1, ny)) from target and obstacle points."""
+    y = np.concatenate([np.asarray(pts_t, float).reshape(-1), np.asarray(pts_o, float).reshape(-1)])
+    q = np.zeros(spec.nq) if q is None else q
+    return q[None], y[None]
+
+
+_FAR_BOX = np.array([[600, 20], [630, 20], [630, 40], [600, 40]] * 2, float)  # a delivered obstacle, far from the target
+_SQUARE = np.array([[100, 100], [200, 100], [200, 200], [100, 200]], float)
+
+
+def test_points_on_the_image_border():
+    t = np.array([[0, 100], [640, 200], [300, 0], [300, 480]], float)  # one point on each border
+    q, y = _single(t, _FAR_BOX)
+    r = check_points(SPEC, q, y, margin_px=0.0)
+    assert float(r.fov_margin[0]) == 0.0 and bool(r.valid[0])
+    r = check_points(SPEC, q, y, margin_px=1.0)
+    assert int(r.reasons[0]) == Reason.FOV
+    q, y = _single(t + [[-1, 0], [0, 0], [0, 0], [0, 0]], _FAR_BOX)  # one pixel outside
+    assert float(check_points(SPEC, q, y, margin_px=0.0).fov_margin[0]) == -1.0
+
+
+def test_missing_target_reading_is_flagged_with_finite_margins():
+    t = _SQUARE.copy()
+    t[2] = np.nan
+    q, y = _single(t, _FAR_BOX)
+    r = check_points(SPEC, q, y)
+    assert int(r.reasons[0]) == Reason.MISSING and not bool(r.valid[0])
+    assert float(r.fov_margin[0]) == UNDECIDED_PX
+    assert 0 < float(r.occlusion_margin[0]) < UNBOUNDED  # decided on the delivered target points
+    q, y = _single(np.full((4, 2), np.nan), _FAR_BOX)  # nothing of the target delivered
+    r = check_points(SPEC, q, y)
+    assert int(r.reasons[0]) == Reason.MISSING | Reason.OCCLUSION
+    assert np.isfinite(float(r.fov_margin[0])) and float(r.occlusion_margin[0]) == UNDECIDED_PX
+
+
+def test_occlusion_needs_three_obstacle_points():
+    o = _FAR_BOX.copy()
+    o[2:] = np.nan  # two corners delivered: occlusion cannot be decided
+    q, y = _single(_SQUARE, o)
+    r = check_points(SPEC, q, y)
+    assert int(r.reasons[0]) == Reason.OCCLUSION and float(r.occlusion_margin[0]) == UNDECIDED_PX
+    assert int(r.n_obstacle[0]) == 2
+    o[2] = _FAR_BOX[2]  # three corners: decided, far away, free
+    assert bool(check_points(SPEC, *_single(_SQUARE, o)).valid[0])
+
+
+def test_occlusion_margin_and_safety_margin():
+    o = _SQUARE + [104.0, 0.0]  # 4 px to the right of the target
+    q, y = _single(_SQUARE, np.concatenate([o, o]))
+    r = check_points(SPEC, q, y, margin_px=5.0)
+    assert float(r.occlusion_margin[0]) == pytest.approx(4.0, abs=_PX_TOL) and int(r.reasons[0]) == Reason.OCCLUSION
+    assert bool(check_points(SPEC, q, y, margin_px=3.0).valid[0])
+    q, y = _single(_SQUARE, np.concatenate([_SQUARE + 30, _SQUARE + 30]))
+    assert float(check_points(SPEC, q, y).occlusion_margin[0]) == pytest.approx(-70.0, abs=_PX_TOL)
+
+
+def test_scene_without_obstacle_is_never_occluded():
+    spec = Spec(q_low=SPEC.q_low, q_high=SPEC.q_high, image_size=(640, 480), ntarget=4, nobstacle=0)
+    q, y = _single(_SQUARE, np.zeros((0, 2)), spec=spec)
+    r = check_points(spec, q, y)
+    assert float(r.occlusion_margin[0]) == UNBOUNDED and bool(r.valid[0])
+
+
+def test_joint_limits_and_safety_margin():
+    lo, hi = SPEC.limits
+    q = np.array([lo + 0.05, hi - 0.05, lo + 0.04, hi + 0.1, (lo + hi) / 2])
+    _, y = _single(_SQUARE, _FAR_BOX)
+    r = check_points(SPEC, q, np.repeat(y, 5, 0), margin_rad=0.05)
+    np.testing.assert_allclose(r.joint_margin, [ref.joint_margin(x, lo, hi) for x in q], atol=_RAD_TOL)
+    # float32 rounding of q - q_low puts "exactly on the margin" within 1e-7 of it: check the sign only.
+    assert list(np.asarray(r.reasons)[2:]) == [Reason.JOINT_LIMIT, Reason.JOINT_LIMIT, 0]
+
+
+def test_singular_jacobian_rows():
+    rng = np.random.default_rng(1)
+    J = rng.normal(0, 40, size=(3, SPEC.ny, SPEC.nq))
+    J[1, : SPEC.ns, 3] = 0.0  # the target does not move with joint 4: singular
+    J[2, SPEC.ns :] = np.nan  # obstacle rows unknown: irrelevant for conditioning
+    q, y = _single(_SQUARE, _FAR_BOX)
+    q, y = np.repeat(q, 3, 0), np.repeat(y, 3, 0)
+    full = check_points(SPEC, q, y, J=J)
+    target = check_points(SPEC, q, y, J=J[:, : SPEC.ns])
+    np.testing.assert_allclose(full.singular_margin, target.singular_margin, rtol=1e-6)
+    assert list(np.asarray(full.reasons)) == [0, Reason.SINGULAR, 0]
+    assert float(check_points(SPEC, q, y).singular_margin[0]) == UNBOUNDED
+
+
+def test_errors_name_the_problem():
+    q, y = _single(_SQUARE, _FAR_BOX)
+    with pytest.raises(ValueError, match=r"q must have shape \(B, 4\), got \(4,\)"):
+        check_points(SPEC, q[0], y)
+    with pytest.raises(ValueError, match=r"y must have shape \(1, 24\), got \(1, 22\)"):
+        check_points(SPEC, q, y[:, :22])
+    with pytest.raises(ValueError, match=r"J must have shape"):
+        check_points(SPEC, q, y, J=np.zeros((1, 5, 4)))
+    with pytest.raises(TypeError, match="spec must be a vmrrt.types.Spec"):
+        check_points({"nq": 4}, q, y)
+    with pytest.raises(ValueError, match="L must be an integer >= 2"):
+        check_edges(SPEC, q, y, np.zeros((1, 24, 4)), q, L=1)
+
+
+def _edges(rng, n):
+    q_a, y_a = _random_points(rng, n, nan_rate=0.0)
+    y_a = y_a.reshape(n, SPEC.npts, 2)
+    y_a[:, :4] = rng.uniform(150, 330, (n, 1, 2)) + rng.uniform(-40, 40, (n, 4, 2))  # start mostly in view
+    y_a = y_a.reshape(n, SPEC.ny)
+    q_b = q_a + rng.normal(0, 0.3, q_a.shape)
+    J_a = rng.normal(0, 300, (n, SPEC.ny, SPEC.nq))
+    J_b = J_a + rng.normal(0, 30, J_a.shape)
+    y_b = y_a + np.einsum("bij,bj->bi", J_a, q_b - q_a) + rng.normal(0, 3, y_a.shape)
+    return q_a, y_a, J_a, q_b, y_b, J_b
+
+
+@pytest.mark.parametrize("blend", [False, True])
+def test_edges_equal_checking_the_points_one_by_one(blend):
+    rng = np.random.default_rng(2)
+    L, n = 8, 60
+    q_a, y_a, J_a, q_b, y_b, J_b = _edges(rng, n)
+    yb, Jb = (y_b, J_b) if blend else (None, None)
+    e = jax.tree.map(np.asarray, check_edges(SPEC, q_a, y_a, J_a, q_b, yb, Jb, L=L, singular=True))
+    args = [jnp.asarray(x, jnp.float32) for x in (q_a, y_a, J_a, q_b)]
+    extra = [None if x is None else jnp.asarray(x, jnp.float32) for x in (yb, Jb)]
+    t, q_t, y_t, J_t = jax.vmap(lambda qa, ya, Ja, qb, yb_, Jb_: edge_points(qa, ya, Ja, qb, yb_, Jb_, L))(*args, *extra)
+    p = jax.tree.map(
+        lambda x: np.asarray(x).reshape(n, L),
+        check_points(SPEC, q_t.reshape(-1, SPEC.nq), y_t.reshape(-1, SPEC.ny), J=J_t.reshape(-1, SPEC.ny, SPEC.nq)),
+    )
+    for k in range(n):
+        bad = np.flatnonzero(~p.valid[k])
+        assert e.valid[k] == (bad.size == 0)
+        assert e.first_invalid[k] == (1.0 if bad.size == 0 else pytest.approx(bad[0] / (L - 1)))
+        assert e.last_valid[k] == (1.0 if bad.size == 0 else pytest.approx(max(bad[0] - 1, 0) / (L - 1)))
+        assert e.reasons[k] == np.bitwise_or.reduce(p.reasons[k])
+        assert e.first_reasons[k] == (0 if bad.size == 0 else p.reasons[k, bad[0]])
+        for field in ("joint_margin", "fov_margin", "occlusion_margin", "singular_margin"):
+            assert getattr(e, field)[k] == pytest.approx(getattr(p, field)[k].min(), rel=1e-5, abs=1e-4)
+    assert 0 < e.valid.sum() < n and np.any((e.first_invalid > 0) & ~e.valid)
+    # jit and vmap do not change the results: one edge at a time gives the same answers.
+    for k in range(0, n, 15):
+        one = check_edges(SPEC, q_a[k : k + 1], y_a[k : k + 1], J_a[k : k + 1], q_b[k : k + 1],
+                          None if yb is None else yb[k : k + 1], None if Jb is None else Jb[k : k + 1], L=L, singular=True)
+        for field in ("valid", "first_invalid", "reasons", "occlusion_margin"):
+            np.testing.assert_allclose(getattr(one, field)[0], getattr(e, field)[k], rtol=1e-5, atol=1e-4)
+
+
+def test_zero_length_edge_is_valid_iff_its_point_is():
+    rng = np.random.default_rng(3)
+    q, y, J, _, _, _ = _edges(rng, 40)
+    e = check_edges(SPEC, q, y, J, q, L=5)
+    p = check_points(SPEC, q, y)
+    np.testing.assert_array_equal(e.valid, p.valid)
+    np.testing.assert_array_equal(e.reasons, p.reasons)
+    assert 0 < int(np.sum(e.valid)) < 40
+    np.testing.assert_array_equal(np.asarray(e.first_invalid)[~np.asarray(p.valid)], 0.0)
+
+
+def test_edge_leaving_joint_range_stops_at_the_limit():
+    q_a = np.array([[0.0, 0.0, 0.0, 0.0]])
+    q_b = np.array([[3.0, 0.0, 0.0, 0.0]])  # J1 limit 2.6, margin 0.05: invalid from t = 2.55 / 3 = 0.85
+    _, y = _single(_SQUARE, _FAR_BOX)
+    e = check_edges(SPEC, q_a, y, np.zeros((1, SPEC.ny, SPEC.nq)), q_b, L=21)
+    assert not bool(e.valid[0]) and int(e.first_reasons[0]) == Reason.JOINT_LIMIT
+    assert float(e.first_invalid[0]) == pytest.approx(0.85) and float(e.last_valid[0]) == pytest.approx(0.8)
+    assert float(e.joint_margin[0]) == pytest.approx(-0.4, abs=_RAD_TOL)
+
+
+def test_no_recompilation_for_the_same_batch_bucket():
+    rng = np.random.default_rng(4)
+    q_a, y_a, J_a, q_b, y_b, J_b = _edges(rng, 32)
+    check_points(SPEC, q_a, y_a, J=J_a)
+    check_edges(SPEC, q_a, y_a, J_a, q_b, L=8)
+    before = dict(validity._TRACES)
+    for k in range(3):  # new values, new margins, numpy and jax inputs: same bucket, no new trace
+        q_a, y_a, J_a, q_b, y_b, J_b = _edges(rng, 32)
+        check_points(SPEC, q_a, jnp.asarray(y_a, jnp.float32), J=J_a, margin_px=2.0 + k, min_singular=0.5 * k)
+        check_edges(SPEC, q_a, y_a, J_a, q_b, L=8, margin_rad=0.01 * k)
+    assert dict(validity._TRACES) == before
+    check_points(SPEC, q_a[:16], y_a[:16])  # a new bucket traces once
+    assert validity._TRACES["check_points"] == before["check_points"] + 1

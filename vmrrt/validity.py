@@ -1,0 +1,371 @@
+"""Occupied space in the visual-motor space: signed margins, validity with reasons, edges.
+
+A visual-motor point ``(q, y)`` is free when every margin clears its safety margin:
+
+* joint limits: ``min_j min(q_j - q_low_j, q_high_j - q_j)``, rad (negative outside);
+* field of view: the smallest distance of a delivered target point to the image
+  border, ``min(u, W - u, v, H - v)``, px (negative outside; exactly 0 on the border);
+* occlusion: the signed distance (``vmrrt.geometry.signed_distance``) between the
+  hull of the delivered target points and the hull of the delivered obstacle
+  points, px (negative = overlap, by the penetration depth). A hidden corner of a
+  convex obstacle lies inside its outline, so the delivered corners' hull is the
+  outline; with fewer than 3 delivered obstacle points occlusion cannot be decided
+  and the point is ``OCCLUSION``. The test cannot know depth order, so it is
+  conservative: an obstacle behind the target still counts;
+* conditioning: the smallest singular value of the target rows of the local
+  Jacobian, px/rad, when one is given.
+
+A point is free iff ``margin >= threshold`` for each (so exactly on the safety
+margin is free). Margins are never NaN: where a margin cannot be computed it is
+``UNDECIDED_PX`` (a missing target point makes ``fov_margin`` that value; no
+delivered target point or fewer than 3 obstacle points make ``occlusion_margin``
+that value), and where a constraint does not apply it is ``UNBOUNDED`` (no obstacle
+in the scene, no Jacobian given). The ``FOV`` bit is decided on the delivered
+target points alone; a missing one sets ``MISSING``.
+
+Kernels are written for one example (shapes below); ``check_points`` and
+``check_edges`` are the batched, jitted entry points (one compilation per spec,
+batch size, ``L`` and presence of Jacobians; pad batches to fixed buckets).
+
+References:
+  A. Shademan, M. Jagersand, Robust sampling-based planning for vision-based
+  control (occupied space in the image); OMPL ``DiscreteMotionValidator``
+  (edge checks at interpolated states, ``lastValid``).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from vmrrt.geometry import delivered, signed_distance
+from vmrrt.types import Reason, Spec
+
+UNDECIDED_PX = -1.0e4  # px; margin where it cannot be computed (missing readings)
+UNBOUNDED = 1.0e6  # margin of a constraint that does not apply (no obstacle, no Jacobian)
+DEFAULT_MIN_SINGULAR = 1.0  # px/rad; smallest singular value of the target Jacobian
+
+_TRACES: collections.Counter = collections.Counter()  # entry point -> times traced (tests read it)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PointValidity:
+    """Validity of visual-motor points (``check_points``). Batched: leading axis B.
+
+    Attributes:
+      valid:            no reason bit set                               (B,)
+      reasons:          bit set of ``Reason`` values, int32             (B,)
+      joint_margin:     distance to the nearest joint limit, rad        (B,)
+      fov_margin:       distance of the target to the image border, px  (B,)
+      occlusion_margin: signed target-obstacle hull distance, px        (B,)
+      singular_margin:  smallest singular value of the target Jacobian  (B,)
+      n_obstacle:       delivered obstacle points, int32                (B,)
+    """
+
+    valid: jax.Array
+    reasons: jax.Array
+    joint_margin: jax.Array
+    fov_margin: jax.Array
+    occlusion_margin: jax.Array
+    singular_margin: jax.Array
+    n_obstacle: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class EdgeValidity:
+    """Validity of edges checked at L interpolated points (``check_edges``). Leading axis B.
+
+    Attributes:
+      valid:            all L points free                                (B,)
+      first_invalid:    fraction t of the first occupied point; 1.0 when valid (B,)
+      last_valid:       fraction t of the last free point before it (OMPL
+                        ``lastValid``); 1.0 when valid, 0.0 when t=0 fails (B,)
+      reasons:          union of the reason bits along the edge, int32   (B,)
+      first_reasons:    reason bits at the first occupied point, int32   (B,)
+      joint_margin:     smallest joint margin along the edge, rad        (B,)
+      fov_margin:       smallest FOV margin along the edge, px           (B,)
+      occlusion_margin: smallest occlusion margin along the edge, px     (B,)
+      singular_margin:  smallest singular value along the edge           (B,)
+    """
+
+    valid: jax.Array
+    first_invalid: jax.Array
+    last_valid: jax.Array
+    reasons: jax.Array
+    first_reasons: jax.Array
+    joint_margin: jax.Array
+    fov_margin: jax.Array
+    occlusion_margin: jax.Array
+    singular_margin: jax.Array
+
+
+def joint_margin(q: jax.Array, q_low: jax.Array, q_high: jax.Array) -> jax.Array:
+    """Distance to the nearest joint limit, negative outside the limits.
+
+    Args:
+      q:      joint angles, rad                                   (nq,)
+      q_low:  lower limits                                        (nq,)
+      q_high: upper limits                                        (nq,)
+
+    Returns:
+      margin, rad                                                 ()
+    """
+    return jnp.min(jnp.minimum(q - q_low, q_high - q))
+
+
+def fov_margin(s: jax.Array, image_size: tuple[int, int]) -> jax.Array:
+    """Smallest distance of a delivered target point to the image border.
+
+    Per point ``min(u, W - u, v, H - v)``: 0 on the border, negative outside.
+
+    Args:
+      s:          target points, NaN pair = missing                (nt, 2)
+      image_size: (W, H) in pixels, static
+
+    Returns:
+      margin over the delivered points, px; ``UNBOUNDED`` when none ()
+    """
+    w, h = image_size
+    per = jnp.minimum(jnp.minimum(s[:, 0], w - s[:, 0]), jnp.minimum(s[:, 1], h - s[:, 1]))
+    return jnp.min(jnp.where(delivered(s), per, UNBOUNDED))
+
+
+def occlusion_margin(s: jax.Array, o: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Signed distance between the target's and the obstacle's image hulls.
+
+    Args:
+      s: target points, NaN pair = missing                         (nt, 2)
+      o: obstacle points, NaN pair = not delivered                 (nob, 2)
+
+    Returns:
+      margin, px: ``UNDECIDED_PX`` when no target point or fewer than 3
+      obstacle points are delivered; ``UNBOUNDED`` when nob == 0    ()
+      delivered obstacle points, int32                              ()
+    """
+    if o.shape[0] == 0:
+        return jnp.asarray(UNBOUNDED, s.dtype), jnp.int32(0)
+    n_ob = jnp.sum(delivered(o)).astype(jnp.int32)
+    sd = signed_distance(s, o)
+    ok = (n_ob >= 3) & jnp.any(delivered(s))
+    return jnp.where(ok, sd, UNDECIDED_PX), n_ob
+
+
+def singular_margin(J: jax.Array) -> jax.Array:
+    """Smallest singular value of a Jacobian (0 where it holds a non-finite entry).
+
+    Args:
+      J: Jacobian of the target coordinates, px/rad               (ns, nq)
+
+    Returns:
+      sigma_min over min(ns, nq) singular values                  ()
+    """
+    finite = jnp.all(jnp.isfinite(J))
+    J = jnp.where(finite, J, 0.0)
+    gram = J.T @ J if J.shape[0] >= J.shape[1] else J @ J.T
+    lam = jnp.linalg.eigvalsh(gram)[0]
+    return jnp.where(finite, jnp.sqrt(jnp.maximum(lam, 0.0)), 0.0)
+
+
+def check_point(spec: Spec, q, y, J, margin_px, margin_rad, min_singular) -> PointValidity:
+    """Margins, validity and reasons of one visual-motor point (unbatched kernel).
+
+    Args:
+      spec:         the scene spec, static
+      q:            joint angles, rad                              (nq,)
+      y:            readings, NaN pair = not delivered             (ny,)
+      J:            local Jacobian or None                         (ny, nq) or (ns, nq)
+      margin_px:    pixel safety margin (FOV, occlusion)           ()
+      margin_rad:   joint-limit safety margin                      ()
+      min_singular: smallest allowed singular value                ()
+
+    Returns:
+      PointValidity with scalar fields.
+    """
+    lo, hi = (jnp.asarray(v, q.dtype) for v in spec.limits)
+    pts = y.reshape(spec.npts, 2)
+    s, o = pts[: spec.ntarget], pts[spec.ntarget :]
+    missing = ~jnp.all(delivered(s))
+    jm = joint_margin(q, lo, hi)
+    fov = fov_margin(s, spec.image_size)
+    occ, n_ob = occlusion_margin(s, o)
+    sig = jnp.asarray(UNBOUNDED, q.dtype) if J is None else singular_margin(J[: spec.ns])
+    bit = lambda flag, r: jnp.where(flag, jnp.int32(r.value), jnp.int32(0))  # noqa: E731
+    reasons = (
+        bit(jm < margin_rad, Reason.JOINT_LIMIT)
+        | bit(fov < margin_px, Reason.FOV)
+        | bit(occ < margin_px, Reason.OCCLUSION)
+        | bit(missing, Reason.MISSING)
+        | bit(sig < min_singular, Reason.SINGULAR)
+    )
+    return PointValidity(
+        valid=reasons == 0,
+        reasons=reasons,
+        joint_margin=jm,
+        fov_margin=jnp.where(missing, UNDECIDED_PX, fov),
+        occlusion_margin=occ,
+        singular_margin=sig,
+        n_obstacle=n_ob,
+    )
+
+
+def edge_points(q_a, y_a, J_a, q_b, y_b, J_b, L: int):
+    """Joint angles, predicted readings and Jacobians at L points along one edge.
+
+    ``t_k = k / (L - 1)``; ``q_t = q_a + t (q_b - q_a)``; ``y_t = y_a + J_a (q_t - q_a)``,
+    blended as ``(1 - t) y_t + t (y_b + J_b (q_t - q_b))`` when ``y_b`` is given
+    (``J_b`` defaults to ``J_a``). The Jacobian is ``(1 - t) J_a + t J_b`` if ``J_b``
+    is given, else ``J_a``. Shapes: q (nq,), y (ny,), J (ny, nq).
+
+    Returns:
+      t (L,), q_t (L, nq), y_t (L, ny), J_t (L, ny, nq).
+    """
+    t = jnp.linspace(0.0, 1.0, L, dtype=q_a.dtype)
+    q_t = q_a + t[:, None] * (q_b - q_a)
+    y_t = y_a + (q_t - q_a) @ J_a.T
+    if y_b is not None:
+        y_end = y_b + (q_t - q_b) @ (J_a if J_b is None else J_b).T
+        y_t = (1.0 - t[:, None]) * y_t + t[:, None] * y_end
+    if J_b is None:
+        J_t = jnp.broadcast_to(J_a, (L,) + J_a.shape)
+    else:
+        J_t = (1.0 - t)[:, None, None] * J_a + t[:, None, None] * J_b
+    return t, q_t, y_t, J_t
+
+
+def check_edge(spec, q_a, y_a, J_a, q_b, y_b, J_b, margin_px, margin_rad, min_singular, L, singular):
+    """Validity of one edge at L interpolated points (unbatched kernel; see ``edge_points``)."""
+    t, q_t, y_t, J_t = edge_points(q_a, y_a, J_a, q_b, y_b, J_b, L)
+    pv = jax.vmap(lambda q, y, J: check_point(spec, q, y, J if singular else None, margin_px, margin_rad, min_singular))(
+        q_t, y_t, J_t
+    )
+    valid = jnp.all(pv.valid)
+    k = jnp.argmin(pv.valid)  # first False (0 when all valid, masked below)
+    union = jax.lax.reduce(pv.reasons, jnp.int32(0), jax.lax.bitwise_or, (0,))
+    return EdgeValidity(
+        valid=valid,
+        first_invalid=jnp.where(valid, 1.0, t[k]),
+        last_valid=jnp.where(valid, 1.0, t[jnp.maximum(k - 1, 0)]),
+        reasons=union,
+        first_reasons=jnp.where(valid, 0, pv.reasons[k]),
+        joint_margin=jnp.min(pv.joint_margin),
+        fov_margin=jnp.min(pv.fov_margin),
+        occlusion_margin=jnp.min(pv.occlusion_margin),
+        singular_margin=jnp.min(pv.singular_margin),
+    )
+
+
+def _check_points_impl(spec, q, y, J, margin_px, margin_rad, min_singular):
+    _TRACES["check_points"] += 1
+    return jax.vmap(lambda q, y, J: check_point(spec, q, y, J, margin_px, margin_rad, min_singular))(q, y, J)
+
+
+def _check_edges_impl(spec, q_a, y_a, J_a, q_b, y_b, J_b, margin_px, margin_rad, min_singular, L, singular):
+    _TRACES["check_edges"] += 1
+    kernel = lambda qa, ya, Ja, qb, yb, Jb: check_edge(  # noqa: E731
+        spec, qa, ya, Ja, qb, yb, Jb, margin_px, margin_rad, min_singular, L, singular
+    )
+    return jax.vmap(kernel)(q_a, y_a, J_a, q_b, y_b, J_b)
+
+
+_check_points_jit = jax.jit(_check_points_impl, static_argnames=("spec",))
+_check_edges_jit = jax.jit(_check_edges_impl, static_argnames=("spec", "L", "singular"))
+
+
+def _array(name, x, shape, allowed_rows=None):
+    """x as a float array of the given batched shape, or a ValueError naming the problem."""
+    if not isinstance(x, jax.Array):
+        x = jnp.asarray(x, dtype=jnp.result_type(float))
+    elif not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    ok = x.ndim == len(shape) and all(e is None or e == a for e, a in zip(shape, x.shape))
+    if allowed_rows is not None and x.ndim == 3:
+        ok = ok or (x.shape[0] == shape[0] and x.shape[1] in allowed_rows and x.shape[2] == shape[2])
+    if not ok:
+        want = "(" + ", ".join("B" if e is None else str(e) for e in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+    return x
+
+
+def _spec_check(spec):
+    if not isinstance(spec, Spec):
+        raise TypeError(f"spec must be a vmrrt.types.Spec, got {type(spec).__name__}")
+
+
+def check_points(
+    spec: Spec, q, y, *, J=None, margin_px=5.0, margin_rad=0.05, min_singular=DEFAULT_MIN_SINGULAR
+) -> PointValidity:
+    """Margins, validity and reasons for a batch of visual-motor points (jitted).
+
+    Args:
+      spec:         scene spec (static: its counts, limits and image size)
+      q:            joint angles, rad                              (B, nq)
+      y:            delivered readings, NaN pair = not delivered   (B, ny)
+      J:            local Jacobians, or None (no SINGULAR test)    (B, ny, nq) or (B, ns, nq)
+      margin_px:    pixel safety margin for FOV and occlusion
+      margin_rad:   joint-limit safety margin
+      min_singular: SINGULAR when the target Jacobian's sigma_min is below this, px/rad
+
+    Returns:
+      PointValidity, fields (B,).
+
+    References:
+      Shademan & Jagersand (occupied space in the image).
+    """
+    _spec_check(spec)
+    q = _array("q", q, (None, spec.nq))
+    y = _array("y", y, (q.shape[0], spec.ny))
+    if J is not None:
+        J = _array("J", J, (q.shape[0], spec.ny, spec.nq), allowed_rows=(spec.ny, spec.ns))
+    return _check_points_jit(spec, q, y, J, margin_px, margin_rad, min_singular)
+
+
+def check_edges(
+    spec: Spec, q_a, y_a, J_a, q_b, y_b=None, J_b=None, *, L: int = 16, margin_px=5.0, margin_rad=0.05,
+    min_singular=DEFAULT_MIN_SINGULAR, singular: bool = False,
+) -> EdgeValidity:
+    """Validity of B edges, each checked at L points with readings predicted by Jacobians (jitted).
+
+    Readings along the edge are ``y_a + J_a (q_t - q_a)``, blended with the end
+    point's prediction when ``y_b`` is given (see ``edge_points``); ``t = k / (L-1)``
+    includes both end points, so a zero-length edge is valid iff its point is.
+
+    Args:
+      spec:      scene spec
+      q_a, q_b:  edge end points, rad                               (B, nq)
+      y_a:       readings at the start                              (B, ny)
+      J_a:       Jacobian at the start                              (B, ny, nq)
+      y_b:       readings at the end, or None                       (B, ny)
+      J_b:       Jacobian at the end, or None                       (B, ny, nq)
+      L:         interpolated points per edge (static, >= 2)
+      singular:  also test the (interpolated) Jacobian's conditioning (static)
+      margin_px, margin_rad, min_singular: as in ``check_points``
+
+    Returns:
+      EdgeValidity, fields (B,).
+
+    References:
+      OMPL DiscreteMotionValidator::checkMotion (lastValid).
+    """
+    _spec_check(spec)
+    if int(L) != L or L < 2:
+        raise ValueError(f"L must be an integer >= 2 (points per edge, both ends included), got {L}")
+    q_a = _array("q_a", q_a, (None, spec.nq))
+    B = q_a.shape[0]
+    y_a = _array("y_a", y_a, (B, spec.ny))
+    J_a = _array("J_a", J_a, (B, spec.ny, spec.nq))
+    q_b = _array("q_b", q_b, (B, spec.nq))
+    y_b = None if y_b is None else _array("y_b", y_b, (B, spec.ny))
+    J_b = None if J_b is None else _array("J_b", J_b, (B, spec.ny, spec.nq))
+    return _check_edges_jit(spec, q_a, y_a, J_a, q_b, y_b, J_b, margin_px, margin_rad, min_singular, int(L), singular)
+
+
+__all__ = [
+    "UNDECIDED_PX", "UNBOUNDED", "DEFAULT_MIN_SINGULAR", "PointValidity", "EdgeValidity",
+    "joint_margin", "fov_margin", "occlusion_margin", "singular_margin", "check_point",
+    "edge_points", "check_edge", "check_points", "check_edges",
+]
