@@ -131,7 +131,7 @@ def estimate_jacobians(
     exclude: jax.Array | None = None,
     threshold: float = OUTLIER_THRESHOLD,
     max_cond: float = MAX_COND,
-    n_subsets: int = 32,
+    n_subsets: int = 16,
     n_iter: int = 8,
     query_chunk: int = 1024,
     memory_chunk: int = 4096,

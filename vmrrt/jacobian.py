@@ -147,15 +147,17 @@ def fit(
     valid: jax.Array,
     *,
     estimator: str = "tukey",
-    n_subsets: int = 32,
+    n_subsets: int = 16,
     n_iter: int = 8,
+    n_rescale: int = 3,
     min_scale: float = 1e-3,
 ) -> Fit:
     """Fits ``y ≈ y0 + J dq`` to one neighbourhood by LS, or Huber / Tukey IRLS.
 
     Huber and Tukey start from the best of ``n_subsets`` random minimal subsets (``nq + 1``
     neighbours with a valid reading, drawn per point) by median residual (LMedS), then run
-    ``n_iter`` IRLS steps, each with a fresh MAD scale of the residual norms. LS weighs every
+    ``n_iter`` IRLS steps; the first ``n_rescale`` take a fresh MAD scale of the residual norms,
+    the later ones keep it (an M-step with fixed scale is cheaper and converges). LS weighs every
     valid reading equally. Invalid readings (NaN, or ``valid`` False) never enter a fit.
 
     Args:
@@ -166,6 +168,7 @@ def fit(
       estimator: "ls", "huber" or "tukey"
       n_subsets: random minimal subsets tried for the high-breakdown start
       n_iter:    IRLS iterations
+      n_rescale: IRLS iterations that re-estimate the scale
       min_scale: floor of the residual scale, pixels (noise-free data)
 
     Returns:
@@ -215,13 +218,15 @@ def fit(
         weight_fn = _huber if estimator == "huber" else _tukey
         mask = pvalid.T
 
-        def step(_, theta):
+        def step(i, carry):
+            theta, scale = carry
             r = residuals(theta)
-            w = weight_fn(r / mad_scale(r, mask)[:, None]) * w_valid
+            scale = jnp.where(i < n_rescale, mad_scale(r, mask), scale)
+            w = weight_fn(r / scale[:, None]) * w_valid
             enough = jnp.sum(w > 1e-6, axis=-1) >= m
-            return jnp.where(enough[:, None, None], _wls(X, yp, w), theta)
+            return jnp.where(enough[:, None, None], _wls(X, yp, w), theta), scale
 
-        theta = jax.lax.fori_loop(0, n_iter, step, theta)
+        theta, _ = jax.lax.fori_loop(0, n_iter, step, (theta, jnp.ones(npts, dtype)))
 
     r = residuals(theta)
     scale = mad_scale(r, pvalid.T)
@@ -270,11 +275,15 @@ def _tukey(u):
 
 
 def _masked_median(x: jax.Array, mask: jax.Array) -> jax.Array:
-    """Median of ``x`` over its last axis where ``mask``; +inf where the mask is empty."""
+    """Median of ``x`` over its last axis where ``mask``; +inf where the mask is empty.
+
+    Only the smallest half is selected (``lax.top_k``), cheaper than a full sort.
+    """
+    K = x.shape[-1]
     n = mask.sum(-1)
-    xs = jnp.sort(jnp.where(mask, x, jnp.inf), axis=-1)
-    lo = jnp.take_along_axis(xs, jnp.maximum((n - 1) // 2, 0)[..., None], axis=-1)[..., 0]
-    hi = jnp.take_along_axis(xs, jnp.maximum(n // 2, 0)[..., None], axis=-1)[..., 0]
+    small = -jax.lax.top_k(-jnp.where(mask, x, jnp.inf), K // 2 + 1)[0]  # ascending
+    lo = jnp.take_along_axis(small, jnp.maximum((n - 1) // 2, 0)[..., None], axis=-1)[..., 0]
+    hi = jnp.take_along_axis(small, (n // 2)[..., None], axis=-1)[..., 0]
     return jnp.where(n > 0, 0.5 * (lo + hi), jnp.inf)
 
 
