@@ -1,0 +1,260 @@
+"""Seeded scene variants that keep the flagship property, and the property's check.
+
+The flagship property (issue "Foundation"): at both keyframes all target points are in view
+and unoccluded; noise-free direct servoing from start to the goal image with the true
+Jacobian has a target point truly occluded by the obstacle on >= 10 % of its steps; and a
+path exists whose true occlusion margin stays >= 10 px (``FlagshipReport.clear_path``).
+
+World side only: this module uses C MuJoCo (float64) for kinematics, rays and contacts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+
+import mujoco
+import numpy as np
+from scipy.optimize import least_squares
+
+from vmrrt.geometry import signed_distance
+from vmrrt.scene import Scene, load_scene
+from vmrrt.world import OCCLUSION_EPS, RAY_GROUPS
+
+SCENES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
+TARGET_POINTS = ((0.08, 0.06), (-0.09, 0.07), (-0.07, -0.06), (0.06, -0.08))  # (y, z) on the face, not symmetric
+MIN_OCCLUDED_FRACTION, MIN_PATH_MARGIN_PX = 0.10, 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Geometry of a variant (metres, radians). The camera poses give the keyframes."""
+
+    target_pos: tuple[float, float, float] = (1.45, 0.0, 0.62)
+    target_yaw: float = 0.0
+    obstacle_pos: tuple[float, float, float] = (1.1, 0.0, 0.62)
+    obstacle_half: tuple[float, float, float] = (0.018, 0.04, 0.026)
+    camera_start: tuple[float, float] = (0.75, 0.18)   # camera (distance before, height above) the target at start
+    camera_goal: tuple[float, float] = (0.55, -0.12)   # and at goal
+    start_row: float = 160.0      # image row of the target's centre at start
+    goal_row: float = 320.0       # and at goal
+
+
+@dataclasses.dataclass(frozen=True)
+class FlagshipReport:
+    """Result of ``check_flagship``; ``ok`` when every part of the property holds."""
+
+    keyframes_clear: bool
+    occluded_fraction: float
+    direct_steps: int
+    clear_path: np.ndarray        # joint waypoints of a path with margin >= 10 px (K, nq), or empty
+    clear_path_margin_px: float
+
+    @property
+    def ok(self) -> bool:
+        return (self.keyframes_clear and self.occluded_fraction >= MIN_OCCLUDED_FRACTION
+                and self.clear_path_margin_px >= MIN_PATH_MARGIN_PX)
+
+
+class _C:
+    """C MuJoCo kinematics, projection and rays of one scene, float64."""
+
+    def __init__(self, scene: Scene):
+        self.scene, self.m = scene, scene.model
+        self.d = mujoco.MjData(self.m)
+        w, h = scene.spec.image_size
+        self.size = np.array([w, h], float)
+        self.f = (h / 2) / np.tan(np.deg2rad(scene.fovy) / 2)
+        self.groups = np.array(RAY_GROUPS, np.uint8)
+
+    def _kin(self, q):
+        self.d.qpos[:] = self.scene.qpos_default
+        self.d.qpos[: len(q)] = q
+        mujoco.mj_kinematics(self.m, self.d)
+        mujoco.mj_camlight(self.m, self.d)
+        c = self.scene.camera_id
+        return self.d.site_xpos[self.scene.site_ids].copy(), self.d.cam_xpos[c].copy(), self.d.cam_xmat[c].reshape(3, 3).copy()
+
+    def features(self, q) -> np.ndarray:
+        """Noise-free pixels (npts, 2), NaN behind the camera."""
+        pts, pos, rot = self._kin(q)
+        pc = (pts - pos) @ rot
+        depth = -pc[:, 2]
+        uv = np.stack([self.size[0] / 2 + self.f * pc[:, 0] / depth, self.size[1] / 2 - self.f * pc[:, 1] / depth], -1)
+        uv[depth <= 1e-6] = np.nan
+        return uv
+
+    def jacobian(self, q, h=1e-6) -> np.ndarray:
+        cols = [(self.features(q + h * e) - self.features(q - h * e)).ravel() / (2 * h) for e in np.eye(len(q))]
+        return np.stack(cols, -1)
+
+    def hidden_by_obstacle(self, q) -> np.ndarray:
+        pts, pos, _ = self._kin(q)
+        out, gid = np.zeros(len(pts), bool), np.zeros(1, np.int32)
+        for i, p in enumerate(pts):
+            dist = mujoco.mj_ray(self.m, self.d, pos, p - pos, self.groups, 1, -1, gid)
+            out[i] = 0 <= dist < 1 - OCCLUSION_EPS and self.m.geom_bodyid[gid[0]] == self.scene.obstacle_body
+        return out
+
+    def margins(self, q) -> tuple[float, float]:
+        """True (occlusion margin, FOV margin) in px from noise-free features."""
+        uv = self.features(q)
+        nt = self.scene.spec.ntarget
+        s = uv[:nt]
+        if not np.all(np.isfinite(s)):
+            return -np.inf, -np.inf
+        fov = float(np.min(np.concatenate([s, self.size - s])))
+        if self.scene.spec.nobstacle == 0:
+            return np.inf, fov
+        return float(signed_distance(s, uv[nt:])), fov
+
+    def contact(self, q) -> bool:
+        self._kin(q)
+        mujoco.mj_collision(self.m, self.d)
+        return bool(np.any(self.d.contact.dist[: self.d.ncon] < 0))
+
+
+def direct_servo(c: _C, q0, s_star, gain=0.1, tol_px=0.5, max_steps=400) -> np.ndarray:
+    """Noise-free UVS with the true Jacobian, q <- q - gain J_s^+ (s - s*): joint path (T, nq)."""
+    lo, hi = c.scene.spec.limits
+    nt, path, q = c.scene.spec.ntarget, [np.asarray(q0, float)], np.asarray(q0, float)
+    for _ in range(max_steps):
+        e = c.features(q)[:nt].ravel() - s_star
+        if np.max(np.abs(e)) <= tol_px:
+            break
+        J = c.jacobian(q)[: 2 * nt]
+        q = np.clip(q - gain * np.linalg.pinv(J) @ e, lo, hi)
+        path.append(q)
+    return np.array(path)
+
+
+def _look_at(c: _C, cam_pos, look, q0, row=None) -> np.ndarray:
+    """Joint angles that put the camera near ``cam_pos``, ``look`` at image row ``row`` (default the
+    centre) of the middle column, and image up = world up."""
+    lo, hi = c.scene.spec.limits
+    centre = c.size / 2 if row is None else np.array([c.size[0] / 2, row])
+
+    def residual(q):
+        _, pos, rot = c._kin(q)
+        pc = (look - pos) @ rot
+        uv = np.array([c.f * pc[0] / -pc[2], -c.f * pc[1] / -pc[2]]) + c.size / 2
+        return np.concatenate([2 * (pos - cam_pos), 5 * (uv - centre) / c.f, [0.5 * (1 - rot[2, 1])]])
+
+    return least_squares(residual, q0, bounds=(lo, hi)).x
+
+
+def _clear_over(c: _C, a, b, n=40) -> float:
+    """Smallest true occlusion margin along the joint-space segment a-b, -inf if any FOV/contact violation."""
+    worst = np.inf
+    for t in np.linspace(0, 1, n):
+        q = (1 - t) * a + t * b
+        occ, fov = c.margins(q)
+        if fov < 0 or c.contact(q):
+            return -np.inf
+        worst = min(worst, occ)
+    return worst
+
+
+def check_flagship(scene: Scene, detours=(0.2, -0.2, 0.25, -0.25, 0.3, -0.3)) -> FlagshipReport:
+    """Check the flagship property with C MuJoCo ground truth (float64)."""
+    c = _C(scene)
+    nt = scene.spec.ntarget
+    clear = True
+    for q in (scene.start_q, scene.goal_q):
+        occ, fov = c.margins(q)
+        clear &= bool(fov > 0 and occ > 0 and not c.hidden_by_obstacle(q)[:nt].any() and not c.contact(q))
+    s_star = c.features(scene.goal_q)[:nt].ravel()
+    path = direct_servo(c, scene.start_q, s_star)
+    occluded = np.mean([c.hidden_by_obstacle(q)[:nt].any() for q in path])
+    best, best_margin = np.zeros((0, scene.spec.nq)), -np.inf
+    mid = 0.5 * (scene.start_q + scene.goal_q)
+    _, pos_mid, _ = c._kin(mid)
+    look = scene.model.body_pos[mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_BODY, "target")]
+    for side in detours:
+        via = _look_at(c, pos_mid + np.array([0, side, 0]), look, mid)
+        margin = min(_clear_over(c, scene.start_q, via), _clear_over(c, via, scene.goal_q))
+        if margin > best_margin:
+            best, best_margin = np.stack([scene.start_q, via, scene.goal_q]), margin
+        if margin >= MIN_PATH_MARGIN_PX:
+            break
+    return FlagshipReport(keyframes_clear=clear, occluded_fraction=float(occluded), direct_steps=len(path),
+                          clear_path=best, clear_path_margin_px=float(best_margin))
+
+
+def scene_xml(layout: Layout, start_q, goal_q, arm_file: str = "wam.xml") -> str:
+    """MJCF text of a variant that includes the arm file."""
+    tx, ty, tz = layout.target_pos
+    ox, oy, oz = layout.obstacle_pos
+    hx, hy, hz = layout.obstacle_half
+    quat = (np.cos(layout.target_yaw / 2), 0.0, 0.0, np.sin(layout.target_yaw / 2))
+    sites = "\n".join(f'      <site name="target_{i}" pos="-0.005 {y} {z}"/>\n'
+                      f'      <geom class="marker" pos="-0.005 {y} {z}" material="marker_mat"/>'
+                      for i, (y, z) in enumerate(TARGET_POINTS))
+    corners = [(sx * hx, sy * hy, sz * hz) for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)]
+    csites = "\n".join(f'      <site name="obstacle_{i}" pos="{x:.5f} {y:.5f} {z:.5f}"/>' for i, (x, y, z) in enumerate(corners))
+    fmt = lambda q: " ".join(f"{v:.6f}" for v in q)
+    return f"""<mujoco model="wam_variant">
+  <include file="{arm_file}"/>
+  <worldbody>
+    <light name="sun" pos="0.5 0 3" dir="0 0 -1" directional="true"/>
+    <geom name="floor" type="plane" size="3 3 0.1" material="floor_mat" class="env"/>
+    <body name="target" pos="{tx:.5f} {ty:.5f} {tz:.5f}" quat="{' '.join(f'{v:.6f}' for v in quat)}">
+      <geom name="target_plate" type="box" size="0.005 0.14 0.11" material="target_mat" class="env"/>
+{sites}
+    </body>
+    <body name="obstacle" pos="{ox:.5f} {oy:.5f} {oz:.5f}">
+      <geom name="obstacle_box" type="box" size="{hx:.5f} {hy:.5f} {hz:.5f}" material="obstacle_mat" class="env"/>
+{csites}
+    </body>
+  </worldbody>
+  <keyframe>
+    <key name="start" qpos="{fmt(start_q)}"/>
+    <key name="goal" qpos="{fmt(goal_q)}"/>
+  </keyframe>
+</mujoco>
+"""
+
+
+def build(layout: Layout, directory: str, name: str) -> tuple[Scene, FlagshipReport]:
+    """Write a variant with keyframes solved from its camera poses; return it with its report."""
+    os.makedirs(directory, exist_ok=True)
+    arm = os.path.join(directory, "wam.xml")
+    if not os.path.exists(arm):
+        shutil.copy(os.path.join(SCENES, "wam.xml"), arm)
+    path = os.path.join(directory, f"{name}.xml")
+    q0 = np.array([0.0, 0.8, 0.0, 1.3])
+    with open(path, "w") as fh:
+        fh.write(scene_xml(layout, q0, q0))
+    c = _C(load_scene(path))
+    look = np.asarray(layout.target_pos)
+    x, y, z = layout.target_pos
+    (sx, sz), (gx, gz) = layout.camera_start, layout.camera_goal
+    start = _look_at(c, np.array([x - sx, y, z + sz]), look, np.array([0.0, 0.64, 0.0, 1.15]), layout.start_row)
+    goal = _look_at(c, np.array([x - gx, y, z + gz]), look, np.array([0.0, 1.5, 0.0, -0.13]), layout.goal_row)
+    with open(path, "w") as fh:
+        fh.write(scene_xml(layout, start, goal))
+    scene = load_scene(path)
+    return scene, check_flagship(scene)
+
+
+def random_layout(rng: np.random.Generator) -> Layout:
+    """A layout near the flagship's: a thin box on the middle line of sight, seen below the target
+    from the high start camera and above it from the low goal camera."""
+    tx, ty, tz = 1.45 + rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.62 + rng.uniform(-0.03, 0.03)
+    return Layout(target_pos=(tx, ty, tz), target_yaw=rng.uniform(-0.1, 0.1),
+                  obstacle_pos=(tx - rng.uniform(0.33, 0.37), ty + rng.uniform(-0.01, 0.01), tz + rng.uniform(-0.01, 0.01)),
+                  obstacle_half=(rng.uniform(0.015, 0.02), rng.uniform(0.035, 0.045), rng.uniform(0.022, 0.03)),
+                  camera_start=(rng.uniform(0.73, 0.77), rng.uniform(0.16, 0.2)),
+                  camera_goal=(rng.uniform(0.53, 0.57), rng.uniform(-0.13, -0.1)),
+                  start_row=rng.uniform(150, 170), goal_row=rng.uniform(310, 330))
+
+
+def generate(seed: int, directory: str, attempts: int = 40) -> tuple[Scene, FlagshipReport]:
+    """A seeded variant that keeps the flagship property (tries up to ``attempts`` layouts)."""
+    rng = np.random.default_rng(seed)
+    for attempt in range(attempts):
+        scene, report = build(random_layout(rng), directory, f"variant_{seed}")
+        if report.ok:
+            return scene, report
+    raise RuntimeError(f"no layout with the flagship property in {attempts} attempts for seed {seed}")
