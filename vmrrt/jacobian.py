@@ -322,15 +322,24 @@ def _wls(X: jax.Array, yp: jax.Array, w: jax.Array) -> jax.Array:
     return _spd_solve(_ridge(G), b)
 
 
-def _lmeds_start(key, X, yp, pvalid, n_subsets):
-    """Best of ``n_subsets`` exact fits to random minimal subsets, per point, by median residual."""
-    K, m = X.shape
-    npts = yp.shape[1]
+def subset_indices(key: jax.Array, pvalid: jax.Array, n_subsets: int, m: int) -> jax.Array:
+    """Random minimal subsets, per point, of ``m`` distinct neighbours with a valid reading.
+
+    Args:
+      key:       PRNG key
+      pvalid:    the neighbour's reading of the point is valid               (K, npts)
+      n_subsets: subsets S
+      m:         subset size (nq + 1)
+
+    Returns:
+      neighbour indices; arbitrary where a point has fewer than m valid        (S, npts, m)
+    """
+    K, npts = pvalid.shape
     perm = jnp.argsort(~pvalid.T, axis=-1, stable=True)  # (npts, K): valid neighbours first
     n = pvalid.sum(0)  # (npts,)
     uni = jax.random.uniform(key, (n_subsets, m))
     chosen = []
-    for j in range(m):  # uniform subsets without replacement among the n valid ones
+    for j in range(m):  # uniform without replacement: the r-th of the not yet chosen
         r = jnp.floor(uni[:, j, None] * jnp.maximum(n - j, 1)).astype(jnp.int32)
         r = jnp.minimum(r, jnp.maximum(n - j - 1, 0))
         if chosen:
@@ -339,7 +348,14 @@ def _lmeds_start(key, X, yp, pvalid, n_subsets):
                 r = r + (r >= srt[..., i])
         chosen.append(r)
     pos = jnp.minimum(jnp.stack(chosen, -1), K - 1)  # (S, npts, m)
-    idx = jnp.take_along_axis(jnp.broadcast_to(perm, (n_subsets, npts, K)), pos, axis=-1)
+    return jnp.take_along_axis(jnp.broadcast_to(perm, (n_subsets, npts, K)), pos, axis=-1)
+
+
+def _lmeds_start(key, X, yp, pvalid, n_subsets):
+    """Best of ``n_subsets`` exact fits to random minimal subsets, per point, by median residual."""
+    K, m = X.shape
+    npts = yp.shape[1]
+    idx = subset_indices(key, pvalid, n_subsets, m)
     Xs = X[idx]  # (S, npts, m, m)
     Ys = yp[idx, jnp.arange(npts)[None, :, None]]  # (S, npts, m, 2)
     G = jnp.einsum("spki,spkj->spij", Xs, Xs)
@@ -351,4 +367,4 @@ def _lmeds_start(key, X, yp, pvalid, n_subsets):
     return jnp.take_along_axis(theta, best[None, :, None, None], axis=0)[0]
 
 
-__all__ = ["ESTIMATORS", "Broyden", "BroydenState", "Fit", "broyden", "fit", "fit_huber", "fit_ls", "fit_tukey"]
+__all__ = ["ESTIMATORS", "Broyden", "BroydenState", "Fit", "broyden", "fit", "fit_huber", "fit_ls", "fit_tukey", "subset_indices"]
