@@ -249,3 +249,22 @@ def test_no_recompilation_for_the_same_batch_bucket():
     assert dict(validity._TRACES) == before
     check_points(SPEC, q_a[:16], y_a[:16])  # a new bucket traces once
     assert validity._TRACES["check_points"] == before["check_points"] + 1
+
+
+def test_chunked_batches_equal_one_vmap(monkeypatch):
+    """Large batches run as lax.map over chunks (CPU); the padding and reassembly change nothing."""
+    monkeypatch.setattr(validity, "CPU_CHUNK", 8)
+    monkeypatch.setattr(validity, "ACCELERATOR_CHUNK", 8)
+    rng = np.random.default_rng(5)
+    q, y = _random_points(rng, 37)  # 5 chunks, the last one padded; a batch size no other test uses
+    J = rng.normal(0, 50, size=(37, SPEC.ny, SPEC.nq))
+    got = check_points(SPEC, q, y, J=J)
+    one = jax.jit(jax.vmap(lambda q, y, J: validity.check_point(SPEC, q, y, J, 5.0, 0.05, 1.0)))
+    want = one(*(jnp.asarray(x, jnp.float32) for x in (q, y, J)))
+    for field in ("valid", "reasons", "joint_margin", "fov_margin", "occlusion_margin", "singular_margin", "n_obstacle"):
+        np.testing.assert_allclose(getattr(got, field), getattr(want, field), rtol=1e-6, err_msg=field)
+    q_a, y_a, J_a, q_b, _, _ = _edges(rng, 37)
+    e = check_edges(SPEC, q_a, y_a, J_a, q_b, L=3)
+    ones = [check_edges(SPEC, q_a[k : k + 1], y_a[k : k + 1], J_a[k : k + 1], q_b[k : k + 1], L=3) for k in (0, 17, 36)]
+    for k, one_e in zip((0, 17, 36), ones):
+        assert float(one_e.first_invalid[0]) == float(e.first_invalid[k]) and int(one_e.reasons[0]) == int(e.reasons[k])

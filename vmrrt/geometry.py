@@ -1,35 +1,32 @@
 """Signed distance between the convex hulls of two small, masked point sets in the image.
 
-Static point counts, no hull construction: the separating-axis theorem over the
-normals of every point pair decides overlap and gives the penetration depth, and
-vertex-segment distances give the gap when the hulls are apart. All of it is a
-fixed number of dot products, so it jits, vmaps and differentiates (almost
-everywhere) like any other array code.
+Static point counts, no hull construction: one maximum of support-function gaps
+over a fixed set of candidate axes gives the signed distance in both regimes
+(apart and overlapping). It is a fixed number of dot products, so it jits, vmaps
+and differentiates (almost everywhere) like any other array code.
 
-Why this is exact (P = conv(a), Q = conv(b), D = P - Q the Minkowski difference,
-signed distance = signed distance from the origin to D):
+Why this is exact (P = conv(a), Q = conv(b), D = P - Q the Minkowski difference;
+the signed distance of P and Q is the signed distance from the origin to D):
 
-* The edges of D are parallel to edges of P or of Q, and every edge of P (of Q)
-  joins two points of ``a`` (of ``b``). So the normals of all point pairs of
-  ``a`` and of ``b`` contain every facet normal of D.
-* For any unit axis n, ``gap(n) = min_i n.a_i - max_j n.b_j = min_{d in D} n.d``.
-  When D holds the origin, ``gap(n) <= -depth`` for every n, with equality at
-  D's nearest facet normal; so ``max_n gap(n) = -depth`` (the penetration depth
-  is the distance from the origin to D's boundary). When D misses the origin,
-  some facet normal has ``gap > 0`` (the hulls are apart).
-* When apart, the closest pair of points of P and Q is a vertex of one against
-  an edge (or vertex) of the other; segments between any two input points lie
-  inside their hull, so the minimum over all vertex-segment and vertex-vertex
-  distances is the Euclidean distance between the hulls.
+* For a unit axis n, ``gap(n) = min_i n.a_i - max_j n.b_j = min_{d in D} n.d``.
+* Overlapping (0 in D): ``gap(n) <= -depth`` for every n (D holds the disc of
+  radius depth), with equality at D's nearest facet normal; so the maximum over
+  any axis set holding D's facet normals is ``-depth``, minus the distance from
+  the origin to D's boundary.
+* Apart: ``max_n gap(n)`` over all unit n is the distance (duality), attained at
+  n* = c / |c| with c the point of D nearest to the origin. c is a vertex
+  ``a_i - b_j`` of D, or lies inside an edge of D, and then n* is that edge's normal.
+* The edges of D are parallel to edges of P or Q, and each edge of P (of Q)
+  joins two points of a (of b). So the candidate axes are: the normals of all
+  point pairs of a and of b (both signs), and the directions ``a_i - b_j``.
 
-Pair directions (not only their normals) are axes too, so the degenerate case of
-two collinear sets on one line is decided correctly. Undelivered points (NaN
-pairs or ``mask`` False) take no part. Kernels are for one pair of point sets;
-batch axes come from ``jax.vmap``.
+Degenerate sets (a point, a segment, two collinear sets) are covered by the same
+argument. Undelivered points (NaN pairs or ``mask`` False) take no part. Kernels
+are for one pair of point sets; batch axes come from ``jax.vmap``.
 
 References:
   S. Gottschalk, M. Lin, D. Manocha, OBBTree, SIGGRAPH 1996 (separating axes);
-  C. Ericson, Real-Time Collision Detection, 2005, ch. 5 (closest points).
+  C. Ericson, Real-Time Collision Detection, 2005, ch. 5 and 9 (support mappings).
 """
 
 from __future__ import annotations
@@ -62,38 +59,18 @@ def delivered(points: jax.Array) -> jax.Array:
     return jnp.all(jnp.isfinite(points), axis=-1)
 
 
-def _axes(p: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Unit pair normals and pair directions of one point set, with their validity.
-
-    Returns (axes (2 * npairs, 2), ok (2 * npairs,)).
-    """
-    i, j = _pairs(p.shape[0])
-    d = p[j] - p[i]
+def _unit(d: jax.Array, ok: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Rows of d (k, 2) scaled to unit length, and ok (k,) cleared where d is ~0."""
     sq = jnp.sum(d * d, axis=-1)
-    ok = mask[i] & mask[j] & (sq > _EPS)
-    d = d / jnp.sqrt(jnp.where(ok, sq, 1.0))[:, None]
-    normals = jnp.stack([-d[:, 1], d[:, 0]], axis=-1)
-    return jnp.concatenate([normals, d]), jnp.concatenate([ok, ok])
+    ok = ok & (sq > _EPS)
+    return d / jnp.sqrt(jnp.where(ok, sq, 1.0))[:, None], ok
 
 
-def _point_segment_sq(x: jax.Array, s0: jax.Array, s1: jax.Array) -> jax.Array:
-    """Squared distances of points x (n, 2) to segments s0-s1 (m, 2), (n, m)."""
-    d = s1 - s0
-    dd = jnp.sum(d * d, axis=-1)
-    w = x[:, None, :] - s0[None, :, :]
-    t = jnp.clip(jnp.sum(w * d, axis=-1) / jnp.where(dd > _EPS, dd, 1.0), 0.0, 1.0)
-    r = w - t[..., None] * d
-    return jnp.sum(r * r, axis=-1)
-
-
-def _vertex_segment_sq(x, xmask, p, pmask) -> jax.Array:
-    """Smallest squared distance of the masked points x to the masked pair segments of p."""
+def _pair_normals(p: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Unit normals of all point pairs of p (n, 2) and their validity: (npairs, 2), (npairs,)."""
     i, j = _pairs(p.shape[0])
-    if i.size == 0:
-        return jnp.inf
-    sq = _point_segment_sq(x, p[i], p[j])
-    ok = xmask[:, None] & (pmask[i] & pmask[j])[None, :]
-    return jnp.min(jnp.where(ok, sq, jnp.inf))
+    d, ok = _unit(p[j] - p[i], mask[i] & mask[j])
+    return jnp.stack([-d[:, 1], d[:, 0]], axis=-1), ok
 
 
 def signed_distance(
@@ -118,7 +95,7 @@ def signed_distance(
       no delivered point                                          ()
 
     References:
-      Gottschalk et al. 1996 (separating axes); Ericson 2005 (closest points).
+      Gottschalk et al. 1996 (separating axes); Ericson 2005 (support mappings).
     """
     a = jnp.asarray(a)
     b = jnp.asarray(b)
@@ -126,34 +103,29 @@ def signed_distance(
         raise ValueError(f"signed_distance takes point sets (n, 2) per example, got {a.shape} and {b.shape}")
     am = delivered(a) if a_mask is None else delivered(a) & a_mask
     bm = delivered(b) if b_mask is None else delivered(b) & b_mask
-    # Centre on a delivered point for float32 precision; zero out masked points (no NaN in grads).
-    ref = jnp.where(jnp.any(am), jnp.sum(jnp.where(am[:, None], a, 0.0), 0) / jnp.maximum(jnp.sum(am), 1), 0.0)
+    # Centre on a's delivered centroid for float32 precision; zero out masked points (no NaN in grads).
+    ref = jnp.sum(jnp.where(am[:, None], a, 0.0), 0) / jnp.maximum(jnp.sum(am), 1)
     a = jnp.where(am[:, None], a - ref, 0.0)
     b = jnp.where(bm[:, None], b - ref, 0.0)
-
-    axes_a, ok_a = _axes(a, am)
-    axes_b, ok_b = _axes(b, bm)
-    axes = jnp.concatenate([axes_a, axes_b])
-    ok = jnp.concatenate([ok_a, ok_b])
-    pa = axes @ a.T  # (naxes, na)
-    pb = axes @ b.T  # (naxes, nb)
     big = jnp.inf
-    a_min = jnp.min(jnp.where(am, pa, big), axis=1)
-    a_max = jnp.max(jnp.where(am, pa, -big), axis=1)
-    b_min = jnp.min(jnp.where(bm, pb, big), axis=1)
-    b_max = jnp.max(jnp.where(bm, pb, -big), axis=1)
-    gaps = jnp.maximum(a_min - b_max, b_min - a_max)
-    sat = jnp.max(jnp.where(ok, gaps, -big), initial=-big)
 
-    vv = jnp.sum((a[:, None, :] - b[None, :, :]) ** 2, axis=-1)
-    sq = jnp.minimum(
-        jnp.min(jnp.where(am[:, None] & bm[None, :], vv, big)),
-        jnp.minimum(_vertex_segment_sq(b, bm, a, am), _vertex_segment_sq(a, am, b, bm)),
-    )
-    # sqrt at 0 has an infinite derivative; guard it (touching sets get a zero gradient).
-    euclid = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
-    apart = (sat > 0) | ~jnp.any(ok)
-    sd = jnp.where(apart, euclid, sat)
+    def extent(axes):  # min/max of the projections of a and b on each axis, (k,) each
+        pa, pb = axes @ a.T, axes @ b.T
+        return (jnp.min(jnp.where(am, pa, big), 1), jnp.max(jnp.where(am, pa, -big), 1),
+                jnp.min(jnp.where(bm, pb, big), 1), jnp.max(jnp.where(bm, pb, -big), 1))
+
+    na, oka = _pair_normals(a, am)
+    nb, okb = _pair_normals(b, bm)
+    normals, ok_n = jnp.concatenate([na, nb]), jnp.concatenate([oka, okb])
+    a_lo, a_hi, b_lo, b_hi = extent(normals)
+    gap_n = jnp.where(ok_n, jnp.maximum(a_lo - b_hi, b_lo - a_hi), -big)  # both signs of each normal
+    diff = (a[:, None, :] - b[None, :, :]).reshape(-1, 2)
+    dirs, ok_d = _unit(diff, (am[:, None] & bm[None, :]).reshape(-1))
+    a_lo, _, _, b_hi = extent(dirs)
+    gap_d = jnp.where(ok_d, a_lo - b_hi, -big)
+    sd = jnp.maximum(jnp.max(gap_n, initial=-big), jnp.max(gap_d))
+    # No valid axis at all: every delivered point of a coincides with every one of b.
+    sd = jnp.where(jnp.any(ok_n) | jnp.any(ok_d), sd, 0.0)
     return jnp.where(jnp.any(am) & jnp.any(bm), sd, jnp.inf)
 
 

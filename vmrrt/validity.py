@@ -47,6 +47,8 @@ from vmrrt.types import Reason, Spec
 UNDECIDED_PX = -1.0e4  # px; margin where it cannot be computed (missing readings)
 UNBOUNDED = 1.0e6  # margin of a constraint that does not apply (no obstacle, no Jacobian)
 DEFAULT_MIN_SINGULAR = 1.0  # px/rad; smallest singular value of the target Jacobian
+CPU_CHUNK = 1024  # examples per sequential chunk on CPU (measured: 2.5x faster than one vmap at B=1e5)
+ACCELERATOR_CHUNK = 1 << 20  # on GPU/TPU one wide vmap is best; chunks only bound the memory
 
 _TRACES: collections.Counter = collections.Counter()  # entry point -> times traced (tests read it)
 
@@ -259,9 +261,27 @@ def check_edge(spec, q_a, y_a, J_a, q_b, y_b, J_b, margin_px, margin_rad, min_si
     )
 
 
+def _chunk_size() -> int:
+    """Examples per chunk: CPU runs chunks in sequence so intermediates stay in cache; GPUs take it all."""
+    return CPU_CHUNK if jax.default_backend() == "cpu" else ACCELERATOR_CHUNK
+
+
+def _batched(kernel, *args):
+    """``jax.vmap(kernel)(*args)`` over the leading axis, in chunks of ``_chunk_size()`` (``lax.map``)."""
+    B = jax.tree.leaves(args)[0].shape[0]
+    chunk = _chunk_size()
+    if B <= chunk:
+        return jax.vmap(kernel)(*args)
+    k = -(-B // chunk)
+    pad = lambda x: jnp.pad(x, [(0, k * chunk - B)] + [(0, 0)] * (x.ndim - 1), mode="edge")  # noqa: E731
+    split = jax.tree.map(lambda x: pad(x).reshape((k, chunk) + x.shape[1:]), args)
+    out = jax.lax.map(lambda xs: jax.vmap(kernel)(*xs), split)
+    return jax.tree.map(lambda x: x.reshape((k * chunk,) + x.shape[2:])[:B], out)
+
+
 def _check_points_impl(spec, q, y, J, margin_px, margin_rad, min_singular):
     _TRACES["check_points"] += 1
-    return jax.vmap(lambda q, y, J: check_point(spec, q, y, J, margin_px, margin_rad, min_singular))(q, y, J)
+    return _batched(lambda q, y, J: check_point(spec, q, y, J, margin_px, margin_rad, min_singular), q, y, J)
 
 
 def _check_edges_impl(spec, q_a, y_a, J_a, q_b, y_b, J_b, margin_px, margin_rad, min_singular, L, singular):
@@ -269,7 +289,7 @@ def _check_edges_impl(spec, q_a, y_a, J_a, q_b, y_b, J_b, margin_px, margin_rad,
     kernel = lambda qa, ya, Ja, qb, yb, Jb: check_edge(  # noqa: E731
         spec, qa, ya, Ja, qb, yb, Jb, margin_px, margin_rad, min_singular, L, singular
     )
-    return jax.vmap(kernel)(q_a, y_a, J_a, q_b, y_b, J_b)
+    return _batched(kernel, q_a, y_a, J_a, q_b, y_b, J_b)
 
 
 _check_points_jit = jax.jit(_check_points_impl, static_argnames=("spec",))
