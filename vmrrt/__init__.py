@@ -1,0 +1,22 @@
+"""vmrrt: robust sampling-based planning in the visual-motor space and uncalibrated visual servoing.
+
+The public API, in one screen. The planning side (memory, estimators, validity, planner, servo)
+sees only an observer ``(key, q) -> y`` and the model-free ``Spec``; the world side (``World``,
+``load_scene``, ``scenegen``) simulates the camera and grades results.
+"""
+
+from vmrrt.types import Observation, Reason, Spec
+from vmrrt.scene import Scene, SceneError, load_scene
+from vmrrt.world import World
+from vmrrt.memory import Memory
+from vmrrt.estimate import Estimate, estimate_jacobians
+from vmrrt.jacobian import broyden
+from vmrrt.explore import explore
+from vmrrt.validity import check_edges, check_points
+
+__all__ = [
+    "Observation", "Reason", "Spec",
+    "Scene", "SceneError", "load_scene", "World",
+    "Memory", "Estimate", "estimate_jacobians", "broyden", "explore",
+    "check_points", "check_edges",
+]

@@ -14,6 +14,7 @@ import dataclasses
 import os
 import shutil
 
+import jax
 import mujoco
 import numpy as np
 from scipy.optimize import least_squares
@@ -25,20 +26,26 @@ from vmrrt.world import OCCLUSION_EPS, RAY_GROUPS
 SCENES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
 TARGET_POINTS = ((0.08, 0.06), (-0.09, 0.07), (-0.07, -0.06), (0.06, -0.08))  # (y, z) on the face, not symmetric
 MIN_OCCLUDED_FRACTION, MIN_PATH_MARGIN_PX = 0.10, 10.0
+_signed_distance = jax.jit(signed_distance)
 
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """Geometry of a variant (metres, radians). The camera poses give the keyframes."""
+    """Geometry of a variant (metres, radians).
 
-    target_pos: tuple[float, float, float] = (1.45, 0.0, 0.62)
+    The keyframes swing J1 by +-``swing`` (and J3 against it) about a middle pose whose camera
+    sits ``camera`` = (distance before, height above) the target, looking at it. The camera
+    moves sideways; the near obstacle moves across the image faster than the far target.
+    """
+
+    target_pos: tuple[float, float, float] = (1.55, 0.0, 0.62)
     target_yaw: float = 0.0
-    obstacle_pos: tuple[float, float, float] = (1.1, 0.0, 0.62)
-    obstacle_half: tuple[float, float, float] = (0.018, 0.04, 0.026)
-    camera_start: tuple[float, float] = (0.75, 0.18)   # camera (distance before, height above) the target at start
-    camera_goal: tuple[float, float] = (0.55, -0.12)   # and at goal
-    start_row: float = 160.0      # image row of the target's centre at start
-    goal_row: float = 320.0       # and at goal
+    obstacle_along: float = 0.32  # obstacle centre on the middle camera's line of sight to the target (fraction)
+    obstacle_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    obstacle_half: tuple[float, float, float] = (0.015, 0.03, 0.03)
+    camera: tuple[float, float] = (0.95, 0.25)
+    swing: float = 0.4
+    counter: float = 0.75         # J3 turns by -counter * swing against J1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +62,10 @@ class FlagshipReport:
     def ok(self) -> bool:
         return (self.keyframes_clear and self.occluded_fraction >= MIN_OCCLUDED_FRACTION
                 and self.clear_path_margin_px >= MIN_PATH_MARGIN_PX)
+
+
+class NotConverged(RuntimeError):
+    """The true-Jacobian direct servo stalled before the goal image (a local minimum)."""
 
 
 class _C:
@@ -107,7 +118,7 @@ class _C:
         fov = float(np.min(np.concatenate([s, self.size - s])))
         if self.scene.spec.nobstacle == 0:
             return np.inf, fov
-        return float(signed_distance(s, uv[nt:])), fov
+        return float(_signed_distance(s, uv[nt:])), fov
 
     def contact(self, q) -> bool:
         self._kin(q)
@@ -122,11 +133,12 @@ def direct_servo(c: _C, q0, s_star, gain=0.1, tol_px=0.5, max_steps=400) -> np.n
     for _ in range(max_steps):
         e = c.features(q)[:nt].ravel() - s_star
         if np.max(np.abs(e)) <= tol_px:
-            break
+            return np.array(path)
         J = c.jacobian(q)[: 2 * nt]
         q = np.clip(q - gain * np.linalg.pinv(J) @ e, lo, hi)
         path.append(q)
-    return np.array(path)
+    raise NotConverged(f"direct servo did not reach the goal image within {max_steps} steps "
+                       f"(error {np.max(np.abs(e)):.2f} px)")
 
 
 def _look_at(c: _C, cam_pos, look, q0, row=None) -> np.ndarray:
@@ -156,7 +168,7 @@ def _clear_over(c: _C, a, b, n=40) -> float:
     return worst
 
 
-def check_flagship(scene: Scene, detours=(0.2, -0.2, 0.25, -0.25, 0.3, -0.3)) -> FlagshipReport:
+def check_flagship(scene: Scene, lifts=(0.1, 0.15, 0.2, 0.25, -0.1, -0.15, -0.2)) -> FlagshipReport:
     """Check the flagship property with C MuJoCo ground truth (float64)."""
     c = _C(scene)
     nt = scene.spec.ntarget
@@ -165,27 +177,32 @@ def check_flagship(scene: Scene, detours=(0.2, -0.2, 0.25, -0.25, 0.3, -0.3)) ->
         occ, fov = c.margins(q)
         clear &= bool(fov > 0 and occ > 0 and not c.hidden_by_obstacle(q)[:nt].any() and not c.contact(q))
     s_star = c.features(scene.goal_q)[:nt].ravel()
-    path = direct_servo(c, scene.start_q, s_star)
+    try:
+        path = direct_servo(c, scene.start_q, s_star)
+    except NotConverged:
+        return FlagshipReport(clear, 0.0, -1, np.zeros((0, scene.spec.nq)), -np.inf)
     occluded = np.mean([c.hidden_by_obstacle(q)[:nt].any() for q in path])
     best, best_margin = np.zeros((0, scene.spec.nq)), -np.inf
-    mid = 0.5 * (scene.start_q + scene.goal_q)
-    _, pos_mid, _ = c._kin(mid)
     look = scene.model.body_pos[mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_BODY, "target")]
-    for side in detours:
-        via = _look_at(c, pos_mid + np.array([0, side, 0]), look, mid)
-        margin = min(_clear_over(c, scene.start_q, via), _clear_over(c, via, scene.goal_q))
+    for lift in lifts:  # rise (or sink) at the start, swing across, come back at the goal
+        ends = []
+        for q in (scene.start_q, scene.goal_q):
+            _, pos, _ = c._kin(q)
+            ends.append(_look_at(c, pos + np.array([0.0, 0.0, lift]), look, q))
+        waypoints = np.stack([scene.start_q, ends[0], ends[1], scene.goal_q])
+        margin = min(_clear_over(c, a, b) for a, b in zip(waypoints[:-1], waypoints[1:]))
         if margin > best_margin:
-            best, best_margin = np.stack([scene.start_q, via, scene.goal_q]), margin
+            best, best_margin = waypoints, margin
         if margin >= MIN_PATH_MARGIN_PX:
             break
     return FlagshipReport(keyframes_clear=clear, occluded_fraction=float(occluded), direct_steps=len(path),
                           clear_path=best, clear_path_margin_px=float(best_margin))
 
 
-def scene_xml(layout: Layout, start_q, goal_q, arm_file: str = "wam.xml") -> str:
+def scene_xml(layout: Layout, obstacle_pos, start_q, goal_q, arm_file: str = "wam.xml") -> str:
     """MJCF text of a variant that includes the arm file."""
     tx, ty, tz = layout.target_pos
-    ox, oy, oz = layout.obstacle_pos
+    ox, oy, oz = obstacle_pos
     hx, hy, hz = layout.obstacle_half
     quat = (np.cos(layout.target_yaw / 2), 0.0, 0.0, np.sin(layout.target_yaw / 2))
     sites = "\n".join(f'      <site name="target_{i}" pos="-0.005 {y} {z}"/>\n'
@@ -225,29 +242,29 @@ def build(layout: Layout, directory: str, name: str) -> tuple[Scene, FlagshipRep
     path = os.path.join(directory, f"{name}.xml")
     q0 = np.array([0.0, 0.8, 0.0, 1.3])
     with open(path, "w") as fh:
-        fh.write(scene_xml(layout, q0, q0))
+        fh.write(scene_xml(layout, (10.0, 0.0, 0.0), q0, q0))
     c = _C(load_scene(path))
     look = np.asarray(layout.target_pos)
     x, y, z = layout.target_pos
-    (sx, sz), (gx, gz) = layout.camera_start, layout.camera_goal
-    start = _look_at(c, np.array([x - sx, y, z + sz]), look, np.array([0.0, 0.64, 0.0, 1.15]), layout.start_row)
-    goal = _look_at(c, np.array([x - gx, y, z + gz]), look, np.array([0.0, 1.5, 0.0, -0.13]), layout.goal_row)
+    distance, height = layout.camera
+    mid = _look_at(c, np.array([x - distance, y, z + height]), look, q0)
+    swing = layout.swing * np.array([1.0, 0.0, -layout.counter, 0.0])
+    start, goal = mid + swing, mid - swing
+    _, cam_mid, _ = c._kin(mid)
+    obstacle = cam_mid + layout.obstacle_along * (look - cam_mid) + np.asarray(layout.obstacle_offset)
     with open(path, "w") as fh:
-        fh.write(scene_xml(layout, start, goal))
+        fh.write(scene_xml(layout, obstacle, start, goal))
     scene = load_scene(path)
     return scene, check_flagship(scene)
 
 
 def random_layout(rng: np.random.Generator) -> Layout:
-    """A layout near the flagship's: a thin box on the middle line of sight, seen below the target
-    from the high start camera and above it from the low goal camera."""
-    tx, ty, tz = 1.45 + rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.62 + rng.uniform(-0.03, 0.03)
-    return Layout(target_pos=(tx, ty, tz), target_yaw=rng.uniform(-0.1, 0.1),
-                  obstacle_pos=(tx - rng.uniform(0.33, 0.37), ty + rng.uniform(-0.01, 0.01), tz + rng.uniform(-0.01, 0.01)),
-                  obstacle_half=(rng.uniform(0.015, 0.02), rng.uniform(0.035, 0.045), rng.uniform(0.022, 0.03)),
-                  camera_start=(rng.uniform(0.73, 0.77), rng.uniform(0.16, 0.2)),
-                  camera_goal=(rng.uniform(0.53, 0.57), rng.uniform(-0.13, -0.1)),
-                  start_row=rng.uniform(150, 170), goal_row=rng.uniform(310, 330))
+    """A random layout around the flagship's defaults."""
+    u = rng.uniform
+    return Layout(target_pos=(1.55 + u(-0.05, 0.05), u(-0.05, 0.05), 0.62 + u(-0.04, 0.04)), target_yaw=u(-0.1, 0.1),
+                  obstacle_along=u(0.26, 0.32), obstacle_offset=(0.0, u(-0.005, 0.005), u(-0.005, 0.005)),
+                  obstacle_half=(u(0.012, 0.018), u(0.025, 0.033), u(0.025, 0.035)),
+                  camera=(u(0.92, 0.98), u(0.22, 0.28)), swing=u(0.37, 0.42), counter=u(0.68, 0.8))
 
 
 def generate(seed: int, directory: str, attempts: int = 40) -> tuple[Scene, FlagshipReport]:
