@@ -96,7 +96,9 @@ def _compiled(k: int, estimator: str, n_subsets: int, n_iter: int, query_chunk: 
         bc = min(query_chunk, B)
         nblk = -(-B // bc)
         pad = nblk * bc - B
-        keys = jax.random.split(key, nblk * bc)
+        keys = jax.random.split(key, B)  # one per query, whatever the chunking
+        if pad:
+            keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, axis=0)])
         padded = [jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1)) for a in (q, y, exclude)]
         xs = [a.reshape((nblk, bc) + a.shape[1:]) for a in padded + [keys]]
 
