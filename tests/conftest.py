@@ -1,0 +1,43 @@
+"""Session fixtures shared by all tests: scenes and worlds are loaded (and compiled) once."""
+
+import os
+
+import numpy as np
+import pytest
+
+from vmrrt.scene import load_scene
+from vmrrt.world import World
+
+SCENES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
+FLAGSHIP = os.path.join(SCENES, "wam_occlusion.xml")
+FREE = os.path.join(SCENES, "wam_free.xml")
+BLOCKED = os.path.join(SCENES, "wam_blocked.xml")
+
+
+@pytest.fixture(scope="session")
+def flagship():
+    return load_scene(FLAGSHIP)
+
+
+@pytest.fixture(scope="session")
+def free_scene():
+    return load_scene(FREE)
+
+
+@pytest.fixture(scope="session")
+def blocked_scene():
+    return load_scene(BLOCKED)
+
+
+@pytest.fixture(scope="session")
+def world(flagship):
+    """Noise-free, outlier-free world of the flagship scene."""
+    return World(flagship)
+
+
+def around(scene, n, spread=0.3, seed=0):
+    """n configurations uniform in a box of half-width ``spread`` around the start and goal keyframes."""
+    rng = np.random.default_rng(seed)
+    centre = np.where(rng.random((n, 1)) < 0.5, scene.start_q, scene.goal_q)
+    lo, hi = scene.spec.limits
+    return np.clip(centre + rng.uniform(-spread, spread, (n, scene.spec.nq)), lo, hi).astype(np.float32)

@@ -1,0 +1,118 @@
+"""The MJX world against C MuJoCo: projection, camprojection sensor, Jacobian, rays, contacts."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from conftest import BLOCKED, FLAGSHIP, FREE, around
+from vmrrt.scene import load_scene
+from vmrrt.scenegen import _C
+from vmrrt.world import OCCLUSION_EPS, RAY_GROUPS, World
+
+FEATURE_TOL_PX = 1e-3   # float32 MJX vs float64 C, for points in the image (round-off ~1e-4 px there;
+                        # a point 1 mm in front of the lens lands 1e5 px away, where float32 gives ~10 px)
+SENSOR_TOL_PX = 1e-9    # relative: float64 pinhole vs MuJoCo's own camprojection sensor (same arithmetic)
+JACOBIAN_RTOL = 1e-4    # float64 jacfwd vs central differences with h = 1e-6 (error ~h^2 and 1e-10/h)
+
+
+def _with_sensors(scene):
+    """The scene's model with a camprojection sensor per feature site (MjSpec)."""
+    spec = mujoco.MjSpec.from_file(scene.path)
+    for sid in scene.site_ids:
+        name = mujoco.mj_id2name(scene.model, mujoco.mjtObj.mjOBJ_SITE, int(sid))
+        spec.add_sensor(type=mujoco.mjtSensor.mjSENS_CAMPROJECTION, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                        objname=name, reftype=mujoco.mjtObj.mjOBJ_CAMERA, refname="eye")
+    return spec.compile()
+
+
+@pytest.mark.parametrize("path", [FLAGSHIP, FREE, BLOCKED])
+def test_features_match_c_mujoco_and_camprojection(path):
+    scene = load_scene(path)
+    q = around(scene, 256, spread=0.12, seed=1)
+    mjx_uv = np.asarray(World(scene).features(q)).reshape(len(q), -1, 2)
+    c = _C(scene)
+    model = _with_sensors(scene)
+    data = mujoco.MjData(model)
+    worst_c, worst_sensor, n_inside = 0.0, 0.0, 0
+    for qi, uv in zip(q.astype(np.float64), mjx_uv):
+        ref = c.features(qi)
+        data.qpos[:] = scene.qpos_default
+        data.qpos[: len(qi)] = qi
+        mujoco.mj_forward(model, data)
+        sensor = data.sensordata.reshape(-1, 2)
+        front = np.isfinite(ref[:, 0])
+        assert np.array_equal(np.isfinite(uv[:, 0]), front)
+        inside = front & np.all((ref >= 0) & (ref <= scene.spec.image_size), axis=1)
+        worst_sensor = max(worst_sensor, np.max(np.abs(sensor[front] - ref[front]) / np.maximum(1, np.abs(ref[front])), initial=0))
+        worst_c = max(worst_c, np.max(np.abs(uv[inside] - ref[inside]), initial=0))
+        n_inside += inside.sum()
+    assert n_inside >= 128 * scene.spec.ntarget, "most sampled target points must be in the image"
+    assert worst_sensor <= SENSOR_TOL_PX, worst_sensor
+    assert worst_c <= FEATURE_TOL_PX, worst_c
+
+
+def test_true_jacobian_matches_central_differences(flagship):
+    q = around(flagship, 8, seed=2).astype(np.float64)
+    c = _C(flagship)
+    with jax.enable_x64(True):
+        J = np.asarray(World(flagship).jacobian(jnp.asarray(q)))
+        assert J.dtype == np.float64
+    for qi, Ji in zip(q, J):
+        ref = c.jacobian(qi)
+        ok = np.isfinite(ref).all(axis=1)
+        rel = np.linalg.norm(Ji[ok] - ref[ok]) / np.linalg.norm(ref[ok])
+        assert rel <= JACOBIAN_RTOL, rel
+
+
+def _c_hidden(scene, q):
+    """Per-point occlusion by C mj_ray: (hidden (npts,), hit body (npts,))."""
+    c = _C(scene)
+    pts, pos, _ = c._kin(q)
+    hidden, body, gid = np.zeros(len(pts), bool), np.full(len(pts), -1), np.zeros(1, np.int32)
+    for i, p in enumerate(pts):
+        dist = mujoco.mj_ray(scene.model, c.d, pos, p - pos, np.array(RAY_GROUPS, np.uint8), 1, -1, gid)
+        hidden[i] = 0 <= dist < 1 - OCCLUSION_EPS
+        body[i] = scene.model.geom_bodyid[gid[0]] if hidden[i] else -1
+    return hidden, body
+
+
+def test_occlusion_matches_mj_ray(flagship, world):
+    from vmrrt.scenegen import direct_servo
+    c = _C(flagship)
+    path = direct_servo(c, flagship.start_q, c.features(flagship.goal_q)[:4].ravel())
+    q = np.concatenate([around(flagship, 160, seed=3), path[:: max(1, len(path) // 40)].astype(np.float32)])
+    hidden, by_obstacle = (np.asarray(a) for a in world.occlusion(q))
+    nt = flagship.spec.ntarget
+    for qi, h, b in zip(q.astype(np.float64), hidden, by_obstacle):
+        ref, body = _c_hidden(flagship, qi)
+        assert np.array_equal(h, ref), (qi, h, ref)
+        assert np.array_equal(b, ref & (body == flagship.obstacle_body))
+    assert len(q) >= 200
+    assert by_obstacle[:, :nt].any(axis=1).sum() >= 10, "the sample must contain truly occluded targets"
+    assert by_obstacle[:, nt:].any(axis=1).mean() > 0.5, "the box must hide its own far corners"
+
+
+def test_contacts(world, flagship):
+    q = np.array([flagship.start_q, flagship.goal_q, [0.0, 2.0, 0.0, 1.5]])
+    assert world.contacts(q).tolist() == [False, False, True]
+
+
+def test_bad_input_is_named(world):
+    with pytest.raises(ValueError, match=r"shape \(B, 4\)"):
+        world.features(np.zeros((3, 5)))
+    with pytest.raises(ValueError, match="NaN"):
+        world.observe(jax.random.key(0), np.full((2, 4), np.nan))
+    with pytest.raises(ValueError, match="outlier_ratio"):
+        World(world.scene, outlier_ratio=1.5)
+
+
+def test_jit_and_batch_sizes_compile_once(world, flagship):
+    q = around(flagship, 5, seed=4)
+    a = world.features(q)
+    b = jnp.stack([world.features(q[i : i + 1])[0] for i in range(5)])
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-3)  # float32, other fusion order
+    n = world._features._cache_size()
+    world.features(q + 0.01)
+    assert world._features._cache_size() == n
