@@ -1,7 +1,9 @@
 """vmrrt.validity against the float64 loop reference, named edge cases, edges, compilation.
 
-The ground-truth test against the simulated world lives in test_validity_world.py.
+The ground-truth test against the simulated world (MJX rays, C MuJoCo poses) is at the end.
 """
+
+import os
 
 import jax
 import jax.numpy as jnp
@@ -268,3 +270,146 @@ def test_chunked_batches_equal_one_vmap(monkeypatch):
     ones = [check_edges(SPEC, q_a[k : k + 1], y_a[k : k + 1], J_a[k : k + 1], q_b[k : k + 1], L=3) for k in (0, 17, 36)]
     for k, one_e in zip((0, 17, 36), ones):
         assert float(one_e.first_invalid[0]) == float(e.first_invalid[k]) and int(one_e.reasons[0]) == int(e.reasons[k])
+
+
+# ---- against the simulated world's ground truth --------------------------------------------
+
+FLAGSHIP = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes", "wam_occlusion.xml")
+N_PER_SCENE = 384  # 6 scenes -> >= 2000 configurations with the whole target in view
+N_VARIANTS = 5
+GRID = 16  # ray grid over the target's feature polygon: GRID * (GRID + 1) / 2 rays per fan triangle
+
+
+def _polygon_grid(p, n=GRID):
+    """Points covering the convex hull of coplanar 3D points p (k, 3): a barycentric grid per fan triangle."""
+    from scipy.spatial import ConvexHull
+
+    c = p.mean(0)
+    _, _, vt = np.linalg.svd(p - c)
+    hv = ConvexHull((p - c) @ vt[:2].T).vertices
+    s, t = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    keep = s + t <= 1
+    s, t = s[keep][:, None], t[keep][:, None]
+    o = p[hv[0]]
+    return np.concatenate([o + s * (p[hv[i]] - o) + t * (p[hv[i + 1]] - o) for i in range(1, len(hv) - 1)])
+
+
+def _polygon_hidden_by_obstacle(scene, q, n=GRID):
+    """Per configuration: does the obstacle hide any point of the target's feature polygon? (B,) bool.
+
+    Exact ray-box (slab) intersection against the obstacle's box geoms posed by C MuJoCo;
+    the same rule as the world's rays: hidden iff 0 <= t < 1 - OCCLUSION_EPS.
+    """
+    import mujoco
+    from vmrrt.world import OCCLUSION_EPS
+
+    m, d = scene.model, mujoco.MjData(scene.model)
+    boxes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == scene.obstacle_body]
+    assert boxes and all(m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in boxes), "obstacle must be boxes"
+    out = np.zeros(len(q), bool)
+    for i, qi in enumerate(np.asarray(q, np.float64)):
+        d.qpos[:] = scene.qpos_default
+        d.qpos[: len(qi)] = qi
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        cam = d.cam_xpos[scene.camera_id].copy()
+        pts = _polygon_grid(d.site_xpos[scene.site_ids[: scene.spec.ntarget]], n)
+        for g in boxes:
+            R, size = d.geom_xmat[g].reshape(3, 3), m.geom_size[g]
+            o, v = (cam - d.geom_xpos[g]) @ R, (pts - cam) @ R
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t1, t2 = (-size - o) / v, (size - o) / v
+            t_in, t_out = np.nanmax(np.minimum(t1, t2), 1), np.nanmin(np.maximum(t1, t2), 1)
+            out[i] |= bool(np.any((t_out >= np.maximum(t_in, 0.0)) & (t_in < 1.0 - OCCLUSION_EPS)))
+    return out
+
+
+def _target_in_view(spec, f):
+    w, h = spec.image_size
+    p = np.asarray(f).reshape(len(f), spec.npts, 2)[:, : spec.ntarget]
+    return np.all(np.isfinite(p).all(-1) & (p[..., 0] >= 0) & (p[..., 0] <= w) & (p[..., 1] >= 0) & (p[..., 1] <= h), 1)
+
+
+def _sample_in_view(scene, world, rng, n, batch=1024):
+    """n configurations with every target point in view: broad proposals (around the start-goal
+    line and uniform in the limits), then perturbations around half occluded, half clear seeds."""
+    spec = scene.spec
+    lo, hi = spec.limits
+    t = rng.uniform(-0.3, 1.3, (batch // 2, 1))
+    line = scene.start_q + t * (scene.goal_q - scene.start_q) + rng.normal(0, 0.3, (batch // 2, spec.nq))
+    q1 = np.clip(np.concatenate([line, rng.uniform(lo, hi, (batch - len(line), spec.nq))]), lo, hi).astype(np.float32)
+    q1 = q1[_target_in_view(spec, world.features(q1))]
+    assert len(q1) > 10, f"{scene.name}: the target is almost never in view; the sampler needs a look"
+    occluded = _polygon_hidden_by_obstacle(scene, q1, n=6)
+    groups = [np.flatnonzero(occluded), np.flatnonzero(~occluded)]
+    seeds = np.concatenate([rng.choice(g, batch // 2) for g in groups if len(g)])
+    q2 = np.clip(q1[seeds] + rng.normal(0, 0.08, (len(seeds), spec.nq)), lo, hi)
+    q2 = np.concatenate([q2, np.repeat(q2[:1], batch - len(q2), 0)]).astype(np.float32)
+    q2 = q2[_target_in_view(spec, world.features(q2))]
+    q = np.concatenate([q2, q1])
+    return q[rng.permutation(len(q))[:n]]
+
+
+def _grade(scene, seed, n=N_PER_SCENE, margin_px=5.0):
+    from vmrrt.world import World
+
+    world, spec = World(scene), scene.spec
+    rng = np.random.default_rng(seed)
+    q = _sample_in_view(scene, world, rng, n)
+    pad = np.concatenate([q, np.repeat(q[:1], n - len(q), 0)])  # one compiled batch size
+    y = np.asarray(world.observe(jax.random.key(seed), pad).y)[: len(q)]  # noise-free readings
+    f = np.asarray(world.features(pad))[: len(q)].reshape(len(q), spec.npts, 2)
+    _, by_obstacle = world.occlusion(pad)
+    res = check_points(spec, q, y, margin_px=margin_px)
+    return dict(
+        scene=scene.name,
+        occluded=np.asarray(by_obstacle)[: len(q), : spec.ntarget].any(1),  # a target point hidden (world's rays)
+        clear=~_polygon_hidden_by_obstacle(scene, q),  # no point of the feature polygon hidden
+        true_margin=np.array([ref.signed_distance(p[: spec.ntarget], p[spec.ntarget :]) for p in f]),
+        flagged=(np.asarray(res.reasons) & (Reason.OCCLUSION | Reason.MISSING)) != 0,
+        decidable=np.asarray(res.n_obstacle) >= 3,
+    )
+
+
+@pytest.fixture(scope="module")
+def graded(tmp_path_factory):
+    pytest.importorskip("mujoco")
+    from vmrrt import scenegen
+    from vmrrt.scene import load_scene
+
+    directory = str(tmp_path_factory.mktemp("variants"))
+    scenes = [load_scene(FLAGSHIP)] + [scenegen.generate(seed, directory)[0] for seed in range(N_VARIANTS)]
+    rows = [_grade(scene, seed) for seed, scene in enumerate(scenes)]
+    return {k: np.concatenate([r[k] for r in rows]) for k in rows[0] if k != "scene"} | {"scenes": [r["scene"] for r in rows]}
+
+
+def confusion(g) -> str:
+    """Confusion matrix of the image-space test (flagged OCCLUSION|MISSING) against ground truth."""
+    occ, clear, flag, tm, dec = g["occluded"], g["clear"], g["flagged"], g["true_margin"], g["decidable"]
+    rows = [
+        ("occluded (a target point hidden)", occ),
+        ("grazed (polygon hidden, no point)", ~occ & ~clear),
+        ("clear, true margin >= 5 px", clear & (tm >= 5) & dec),
+        ("clear, true margin 0-5 px", clear & (tm >= 0) & (tm < 5) & dec),
+        ("clear, image overlap < 0 px", clear & (tm < 0) & dec),
+        ("clear, < 3 obstacle points", clear & ~dec),
+    ]
+    lines = [f"{'truth':<36}{'n':>6}{'flagged':>9}{'passed':>8}"]
+    lines += [f"{name:<36}{m.sum():>6}{(m & flag).sum():>9}{(m & ~flag).sum():>8}" for name, m in rows]
+    return "\n".join(lines)
+
+
+@pytest.mark.slow
+def test_image_occlusion_against_ground_truth(graded):
+    g = graded
+    occ, clear, flag, tm, dec = g["occluded"], g["clear"], g["flagged"], g["true_margin"], g["decidable"]
+    print(f"\nscenes {g['scenes']}\n{confusion(g)}")
+    assert len(occ) >= 2000 and len(g["scenes"]) >= 1 + N_VARIANTS
+    assert occ.mean() >= 0.15, f"only {occ.mean():.1%} truly occluded"
+    assert not np.any(occ & clear), "the polygon grid must see every hidden target point"
+    # (a) zero missed occlusions.
+    assert np.sum(occ & ~flag) == 0, f"{np.sum(occ & ~flag)} truly occluded configurations passed"
+    # (b) false alarms among truly clear configurations outside the safety band where the test can decide.
+    fair = clear & dec & (tm >= 5)
+    assert fair.sum() >= 100, f"only {fair.sum()} truly clear, decidable configurations: the sampler needs a look"
+    assert flag[fair].mean() <= 0.02, f"false alarms {flag[fair].mean():.1%} among truly clear configurations"

@@ -1,0 +1,134 @@
+"""Free and occupied visual-motor space of a scene on a 2D slice of joint space, coloured by reason.
+
+Two joints vary over a grid, the others stay at the start keyframe. Left: what the planner
+decides from the camera's noise-free readings and the true Jacobian (``check_points``,
+image-space occlusion with the safety margin). Right: ground truth from the world (a target
+point hidden in 3D by the obstacle, a target point out of view, joint limits). Start and goal
+keyframes are marked when they lie on the slice. Writes a PNG and a JSON summary.
+
+    python experiments/free_space_slice.py                       # J1 x J2 of the flagship scene
+    python experiments/free_space_slice.py --joints 0 3 --n 160
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import jax
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import ListedColormap  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+
+from vmrrt.scene import load_scene  # noqa: E402
+from vmrrt.types import Reason  # noqa: E402
+from vmrrt.validity import check_points  # noqa: E402
+from vmrrt.world import World  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Display classes, in priority order when a point has several reasons.
+CLASSES = (
+    ("free", None, "#f4f4f4"),
+    ("joint limit", Reason.JOINT_LIMIT, "#444444"),
+    ("field of view", Reason.FOV, "#7fb3d5"),
+    ("occlusion", Reason.OCCLUSION, "#e67e22"),
+    ("missing reading", Reason.MISSING, "#c0392b"),
+    ("singular", Reason.SINGULAR, "#8e44ad"),
+)
+
+
+def classify(reasons: np.ndarray) -> np.ndarray:
+    """Index into CLASSES of the highest-priority reason of each bit set (0 = free)."""
+    out = np.zeros(reasons.shape, int)
+    for k in range(len(CLASSES) - 1, 0, -1):
+        out = np.where(reasons & int(CLASSES[k][1]), k, out)
+    return out
+
+
+def ground_truth(world: World, q: np.ndarray, margin_rad: float) -> np.ndarray:
+    """True reason bits: JOINT_LIMIT, FOV (a target point behind or outside the image), OCCLUSION (3D)."""
+    spec = world.spec
+    lo, hi = spec.limits
+    f = np.asarray(world.features(q)).reshape(len(q), spec.npts, 2)[:, : spec.ntarget]
+    w, h = spec.image_size
+    inside = np.isfinite(f).all(-1) & (f[..., 0] >= 0) & (f[..., 0] <= w) & (f[..., 1] >= 0) & (f[..., 1] <= h)
+    _, by_obstacle = world.occlusion(q)
+    bits = np.where(np.min(np.minimum(q - lo, hi - q), 1) < margin_rad, int(Reason.JOINT_LIMIT), 0)
+    bits |= np.where(~inside.all(1), int(Reason.FOV), 0)
+    bits |= np.where(np.asarray(by_obstacle)[:, : spec.ntarget].any(1), int(Reason.OCCLUSION), 0)
+    return bits
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scene", default=os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
+    p.add_argument("--joints", type=int, nargs=2, default=(0, 1), help="the two joints that vary (0-based)")
+    p.add_argument("--range0", type=float, nargs=2, default=None, help="range of the first joint (default: limits)")
+    p.add_argument("--range1", type=float, nargs=2, default=None, help="range of the second joint (default: limits)")
+    p.add_argument("--n", type=int, default=120, help="grid points per joint")
+    p.add_argument("--margin-px", type=float, default=5.0)
+    p.add_argument("--margin-rad", type=float, default=0.05)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=os.path.join(ROOT, "results", "free_space_slice.png"))
+    a = p.parse_args(argv)
+
+    scene = load_scene(a.scene)
+    spec, world = scene.spec, World(scene)
+    lo, hi = spec.limits
+    j0, j1 = a.joints
+    r0 = a.range0 or (lo[j0], hi[j0])
+    r1 = a.range1 or (lo[j1], hi[j1])
+    g0, g1 = np.linspace(*r0, a.n), np.linspace(*r1, a.n)
+    G0, G1 = np.meshgrid(g0, g1)  # rows: joint j1, columns: joint j0
+    q = np.tile(scene.start_q, (G0.size, 1))
+    q[:, j0], q[:, j1] = G0.ravel(), G1.ravel()
+    q = q.astype(np.float32)
+
+    y = world.observe(jax.random.key(a.seed), q).y  # noise-free: the world was made with noise_px=0
+    J = world.jacobian(q)
+    res = check_points(spec, q, y, J=J, margin_px=a.margin_px, margin_rad=a.margin_rad)
+    planner = np.asarray(res.reasons)
+    truth = ground_truth(world, q, a.margin_rad)
+
+    cmap = ListedColormap([c for _, _, c in CLASSES])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), sharey=True, constrained_layout=True)
+    titles = (f"planner: image-space validity ({a.margin_px:g} px, {a.margin_rad:g} rad)", "ground truth (3D ray casting)")
+    for ax, bits, title in zip(axes, (planner, truth), titles):
+        ax.imshow(classify(bits).reshape(G0.shape), origin="lower", cmap=cmap, vmin=-0.5, vmax=len(CLASSES) - 0.5,
+                  extent=(r0[0], r0[1], r1[0], r1[1]), aspect="auto", interpolation="nearest")
+        for name, qk, m in (("start", scene.start_q, "o"), ("goal", scene.goal_q, "*")):
+            others = [k for k in range(spec.nq) if k not in (j0, j1)]
+            if np.allclose(qk[others], scene.start_q[others]):
+                ax.plot(qk[j0], qk[j1], m, color="k", ms=10, mfc="w", label=name)
+        ax.set_title(title)
+        ax.set_xlabel(f"J{j0 + 1} (rad)")
+    axes[0].set_ylabel(f"J{j1 + 1} (rad)")
+    fixed = ", ".join(f"J{k + 1}={scene.start_q[k]:.2f}" for k in range(spec.nq) if k not in (j0, j1))
+    fig.suptitle(f"{scene.name}: free and occupied space, {fixed}")
+    handles = [Patch(color=c, label=n) for n, _, c in CLASSES] + axes[0].get_legend_handles_labels()[0]
+    fig.legend(handles=handles, loc="outside right center")
+    os.makedirs(os.path.dirname(a.out), exist_ok=True)
+    fig.savefig(a.out, dpi=120)
+
+    occ_true = (truth & Reason.OCCLUSION) != 0
+    flagged = (planner & (Reason.OCCLUSION | Reason.MISSING)) != 0
+    summary = dict(
+        scene=scene.name, joints=[j0, j1], n=a.n, seed=a.seed, margin_px=a.margin_px, margin_rad=a.margin_rad,
+        device=str(jax.devices()[0]),
+        planner_fraction={n: float(np.mean(classify(planner) == k)) for k, (n, _, _) in enumerate(CLASSES)},
+        truth_fraction={n: float(np.mean(classify(truth) == k)) for k, (n, _, _) in enumerate(CLASSES)},
+        missed_occlusions=int(np.sum(occ_true & ~flagged)),
+    )
+    with open(os.path.splitext(a.out)[0] + ".json", "w") as fh:
+        json.dump(summary, fh, indent=1)
+    print(json.dumps(summary, indent=1))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
