@@ -2,6 +2,8 @@
 
 import os
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's offscreen renderer; must be set before mujoco loads
+
 import numpy as np
 import pytest
 
