@@ -5,6 +5,11 @@ sees only an observer ``(key, q) -> y`` and the model-free ``Spec``; the world s
 ``load_scene``, ``scenegen``) simulates the camera and grades results.
 """
 
+import os as _os
+
+# MuJoCo picks its OpenGL platform when it loads: default to software EGL for offscreen rendering.
+_os.environ.setdefault("MUJOCO_GL", "egl")
+
 from vmrrt.types import Observation, Reason, Spec
 from vmrrt.scene import Scene, SceneError, load_scene
 from vmrrt.world import World
