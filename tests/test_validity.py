@@ -324,15 +324,37 @@ def _polygon_hidden_by_obstacle(scene, q, n=GRID):
     return out
 
 
+def _target_hidden_by_obstacle(scene, q):
+    """Per configuration and target point: hidden by the obstacle? The world's rule, cast by C
+    ``mj_ray`` (hidden iff 0 <= dist < 1 - OCCLUSION_EPS, hit geom on the obstacle body). (B, nt)."""
+    import mujoco
+    from vmrrt.world import OCCLUSION_EPS, RAY_GROUPS
+
+    m, d = scene.model, mujoco.MjData(scene.model)
+    groups, gid = np.array(RAY_GROUPS, np.uint8), np.zeros(1, np.int32)
+    out = np.zeros((len(q), scene.spec.ntarget), bool)
+    for i, qi in enumerate(np.asarray(q, np.float64)):
+        d.qpos[:] = scene.qpos_default
+        d.qpos[: len(qi)] = qi
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        cam = d.cam_xpos[scene.camera_id].copy()
+        for k, site in enumerate(scene.site_ids[: scene.spec.ntarget]):
+            dist = mujoco.mj_ray(m, d, cam, d.site_xpos[site] - cam, groups, 1, -1, gid)
+            out[i, k] = 0 <= dist < 1 - OCCLUSION_EPS and m.geom_bodyid[gid[0]] == scene.obstacle_body
+    return out
+
+
 def _target_in_view(spec, f):
     w, h = spec.image_size
     p = np.asarray(f).reshape(len(f), spec.npts, 2)[:, : spec.ntarget]
     return np.all(np.isfinite(p).all(-1) & (p[..., 0] >= 0) & (p[..., 0] <= w) & (p[..., 1] >= 0) & (p[..., 1] <= h), 1)
 
 
-def _sample_in_view(scene, world, rng, n, batch=1024):
+def _sample_in_view(scene, world, rng, n, batch):
     """n configurations with every target point in view: broad proposals (around the start-goal
-    line and uniform in the limits), then perturbations around half occluded, half clear seeds."""
+    line and uniform in the limits), then perturbations around half occluded, half clear seeds.
+    Every world call has ``batch`` rows, so each world function compiles once."""
     spec = scene.spec
     lo, hi = spec.limits
     t = rng.uniform(-0.3, 1.3, (batch // 2, 1))
@@ -350,20 +372,19 @@ def _sample_in_view(scene, world, rng, n, batch=1024):
     return q[rng.permutation(len(q))[:n]]
 
 
-def _grade(scene, seed, n=N_PER_SCENE, margin_px=5.0):
+def _grade(scene, seed, n=N_PER_SCENE, batch=1024, margin_px=5.0):
     from vmrrt.world import World
 
     world, spec = World(scene), scene.spec
     rng = np.random.default_rng(seed)
-    q = _sample_in_view(scene, world, rng, n)
-    pad = np.concatenate([q, np.repeat(q[:1], n - len(q), 0)])  # one compiled batch size
+    q = _sample_in_view(scene, world, rng, n, batch)
+    pad = np.concatenate([q, np.repeat(q[:1], batch - len(q), 0)])
     y = np.asarray(world.observe(jax.random.key(seed), pad).y)[: len(q)]  # noise-free readings
     f = np.asarray(world.features(pad))[: len(q)].reshape(len(q), spec.npts, 2)
-    _, by_obstacle = world.occlusion(pad)
     res = check_points(spec, q, y, margin_px=margin_px)
     return dict(
         scene=scene.name,
-        occluded=np.asarray(by_obstacle)[: len(q), : spec.ntarget].any(1),  # a target point hidden (world's rays)
+        occluded=_target_hidden_by_obstacle(scene, q).any(1),  # a target point hidden by the obstacle
         clear=~_polygon_hidden_by_obstacle(scene, q),  # no point of the feature polygon hidden
         true_margin=np.array([ref.signed_distance(p[: spec.ntarget], p[spec.ntarget :]) for p in f]),
         flagged=(np.asarray(res.reasons) & (Reason.OCCLUSION | Reason.MISSING)) != 0,
