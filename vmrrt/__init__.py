@@ -5,10 +5,12 @@ sees only an observer ``(key, q) -> y`` and the model-free ``Spec``; the world s
 ``load_scene``, ``scenegen``) simulates the camera and grades results.
 """
 
+import ctypes.util as _ctypes_util
 import os as _os
 
-# MuJoCo picks its OpenGL platform when it loads: default to software EGL for offscreen rendering.
-_os.environ.setdefault("MUJOCO_GL", "egl")
+# MuJoCo picks its OpenGL platform when it loads: default to EGL (software on CPU machines) for
+# offscreen rendering where an EGL library exists; elsewhere leave rendering off.
+_os.environ.setdefault("MUJOCO_GL", "egl" if _ctypes_util.find_library("EGL") else "disabled")
 
 from vmrrt.types import Observation, Reason, Spec
 from vmrrt.scene import Scene, SceneError, load_scene
