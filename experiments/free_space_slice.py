@@ -42,12 +42,46 @@ CLASSES = (
 )
 
 
-def classify(reasons: np.ndarray) -> np.ndarray:
-    """Index into CLASSES of the highest-priority reason of each bit set (0 = free)."""
+def classify(reasons: np.ndarray, no_target: np.ndarray | None = None) -> np.ndarray:
+    """Index into CLASSES of the highest-priority reason of each bit set (0 = free).
+
+    Where no target point is delivered at all (``no_target``), the class is "missing reading"
+    (occlusion is then undecidable too, but the cause is that the target is not seen).
+    """
     out = np.zeros(reasons.shape, int)
     for k in range(len(CLASSES) - 1, 0, -1):
         out = np.where(reasons & int(CLASSES[k][1]), k, out)
+    if no_target is not None:
+        missing = [k for k, (_, r, _) in enumerate(CLASSES) if r == Reason.MISSING][0]
+        out = np.where(no_target & (out != 1), missing, out)  # joint limits still show
     return out
+
+
+def slice_q(start_q, joints, r0, r1, n):
+    """Grid configurations (n * n, nq): joints vary over r0 x r1, the rest stay at start_q."""
+    G0, G1 = np.meshgrid(np.linspace(*r0, n), np.linspace(*r1, n))
+    q = np.tile(start_q, (G0.size, 1))
+    q[:, joints[0]], q[:, joints[1]] = G0.ravel(), G1.ravel()
+    return q.astype(np.float32)
+
+
+def in_view_window(world, start_q, joints, lo, hi, n, pad=0.25):
+    """Bounding box (r0, r1) of the slice where the whole target is in view, padded by a fraction."""
+    spec = world.spec
+    r0, r1 = (lo[joints[0]], hi[joints[0]]), (lo[joints[1]], hi[joints[1]])
+    q = slice_q(start_q, joints, r0, r1, n)
+    f = np.asarray(world.features(q)).reshape(len(q), spec.npts, 2)[:, : spec.ntarget]
+    w, h = spec.image_size
+    seen = np.all(np.isfinite(f).all(-1) & (f[..., 0] >= 0) & (f[..., 0] <= w) & (f[..., 1] >= 0) & (f[..., 1] <= h), 1)
+    if not seen.any():
+        return r0, r1
+    out = []
+    for j, r in zip(joints, (r0, r1)):
+        a, b = q[seen, j].min(), q[seen, j].max()
+        step = (r[1] - r[0]) / (n - 1)
+        m = pad * (b - a) + 2 * step
+        out.append((max(r[0], a - m), min(r[1], b + m)))
+    return tuple(out)
 
 
 def ground_truth(world: World, q: np.ndarray, margin_rad: float) -> np.ndarray:
@@ -68,8 +102,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", default=os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
     p.add_argument("--joints", type=int, nargs=2, default=(0, 1), help="the two joints that vary (0-based)")
-    p.add_argument("--range0", type=float, nargs=2, default=None, help="range of the first joint (default: limits)")
-    p.add_argument("--range1", type=float, nargs=2, default=None, help="range of the second joint (default: limits)")
+    p.add_argument("--range0", type=float, nargs=2, default=None, help="range of the first joint (default: auto)")
+    p.add_argument("--range1", type=float, nargs=2, default=None, help="range of the second joint (default: auto)")
+    p.add_argument("--full", action="store_true", help="default ranges are the joint limits, not the in-view window")
     p.add_argument("--n", type=int, default=120, help="grid points per joint")
     p.add_argument("--margin-px", type=float, default=5.0)
     p.add_argument("--margin-rad", type=float, default=0.05)
@@ -81,15 +116,16 @@ def main(argv=None):
     spec, world = scene.spec, World(scene)
     lo, hi = spec.limits
     j0, j1 = a.joints
-    r0 = a.range0 or (lo[j0], hi[j0])
-    r1 = a.range1 or (lo[j1], hi[j1])
-    g0, g1 = np.linspace(*r0, a.n), np.linspace(*r1, a.n)
-    G0, G1 = np.meshgrid(g0, g1)  # rows: joint j1, columns: joint j0
-    q = np.tile(scene.start_q, (G0.size, 1))
-    q[:, j0], q[:, j1] = G0.ravel(), G1.ravel()
-    q = q.astype(np.float32)
+    if a.full:
+        auto = ((lo[j0], hi[j0]), (lo[j1], hi[j1]))
+    else:  # a first pass over the limits finds where the target is in view
+        auto = in_view_window(world, scene.start_q, (j0, j1), lo, hi, a.n)
+    r0, r1 = a.range0 or auto[0], a.range1 or auto[1]
+    q = slice_q(scene.start_q, (j0, j1), r0, r1, a.n)  # rows: joint j1, columns: joint j0
+    shape = (a.n, a.n)
 
     y = world.observe(jax.random.key(a.seed), q).y  # noise-free: the world was made with noise_px=0
+    no_target = np.all(np.isnan(np.asarray(y)[:, : spec.ns]), 1)
     J = world.jacobian(q)
     res = check_points(spec, q, y, J=J, margin_px=a.margin_px, margin_rad=a.margin_rad)
     planner = np.asarray(res.reasons)
@@ -98,13 +134,19 @@ def main(argv=None):
     cmap = ListedColormap([c for _, _, c in CLASSES])
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), sharey=True, constrained_layout=True)
     titles = (f"planner: image-space validity ({a.margin_px:g} px, {a.margin_rad:g} rad)", "ground truth (3D ray casting)")
-    for ax, bits, title in zip(axes, (planner, truth), titles):
-        ax.imshow(classify(bits).reshape(G0.shape), origin="lower", cmap=cmap, vmin=-0.5, vmax=len(CLASSES) - 0.5,
+    classes = (classify(planner, no_target), classify(truth))
+    for ax, cls, title in zip(axes, classes, titles):
+        ax.imshow(cls.reshape(shape), origin="lower", cmap=cmap, vmin=-0.5, vmax=len(CLASSES) - 0.5,
                   extent=(r0[0], r0[1], r1[0], r1[1]), aspect="auto", interpolation="nearest")
+        others = [k for k in range(spec.nq) if k not in (j0, j1)]
         for name, qk, m in (("start", scene.start_q, "o"), ("goal", scene.goal_q, "*")):
-            others = [k for k in range(spec.nq) if k not in (j0, j1)]
-            if np.allclose(qk[others], scene.start_q[others]):
-                ax.plot(qk[j0], qk[j1], m, color="k", ms=10, mfc="w", label=name)
+            on = np.allclose(qk[others], scene.start_q[others])
+            if not (r0[0] <= qk[j0] <= r0[1] and r1[0] <= qk[j1] <= r1[1]):
+                continue
+            ax.plot(qk[j0], qk[j1], m, color="k", ms=11, mfc="w" if on else "none",
+                    label=name if on else f"{name} (off the slice, projected)")
+        ax.set_xlim(*r0)
+        ax.set_ylim(*r1)
         ax.set_title(title)
         ax.set_xlabel(f"J{j0 + 1} (rad)")
     axes[0].set_ylabel(f"J{j1 + 1} (rad)")
@@ -120,9 +162,18 @@ def main(argv=None):
     summary = dict(
         scene=scene.name, joints=[j0, j1], n=a.n, seed=a.seed, margin_px=a.margin_px, margin_rad=a.margin_rad,
         device=str(jax.devices()[0]),
-        planner_fraction={n: float(np.mean(classify(planner) == k)) for k, (n, _, _) in enumerate(CLASSES)},
-        truth_fraction={n: float(np.mean(classify(truth) == k)) for k, (n, _, _) in enumerate(CLASSES)},
+        ranges=[list(map(float, r0)), list(map(float, r1))],
+        planner_fraction={n: float(np.mean(classes[0] == k)) for k, (n, _, _) in enumerate(CLASSES)},
+        truth_fraction={n: float(np.mean(classes[1] == k)) for k, (n, _, _) in enumerate(CLASSES)},
         missed_occlusions=int(np.sum(occ_true & ~flagged)),
+        truly_free=int(np.sum(truth == 0)),
+        truly_free_flagged_by=dict(
+            fewer_than_3_obstacle_points=int(np.sum((truth == 0) & (np.asarray(res.n_obstacle) < 3))),
+            occlusion_margin=int(np.sum((truth == 0) & (np.asarray(res.n_obstacle) >= 3) & ((planner & Reason.OCCLUSION) != 0))),
+            missing=int(np.sum((truth == 0) & ((planner & Reason.MISSING) != 0))),
+            fov=int(np.sum((truth == 0) & ((planner & Reason.FOV) != 0))),
+            any=int(np.sum((truth == 0) & (planner != 0))),
+        ),
     )
     with open(os.path.splitext(a.out)[0] + ".json", "w") as fh:
         json.dump(summary, fh, indent=1)

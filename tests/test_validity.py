@@ -114,6 +114,7 @@ def test_occlusion_needs_three_obstacle_points():
     r = check_points(SPEC, q, y)
     assert int(r.reasons[0]) == Reason.OCCLUSION and float(r.occlusion_margin[0]) == UNDECIDED_PX
     assert int(r.n_obstacle[0]) == 2
+    assert bool(check_points(SPEC, q, y, min_obstacle=2).valid[0])  # the threshold is settable
     o[2] = _FAR_BOX[2]  # three corners: decided, far away, free
     assert bool(check_points(SPEC, *_single(_SQUARE, o)).valid[0])
 
@@ -261,7 +262,8 @@ def test_chunked_batches_equal_one_vmap(monkeypatch):
     q, y = _random_points(rng, 37)  # 5 chunks, the last one padded; a batch size no other test uses
     J = rng.normal(0, 50, size=(37, SPEC.ny, SPEC.nq))
     got = check_points(SPEC, q, y, J=J)
-    one = jax.jit(jax.vmap(lambda q, y, J: validity.check_point(SPEC, q, y, J, 5.0, 0.05, 1.0)))
+    th = validity._thresholds(5.0, 0.05, 1.0, 3)
+    one = jax.jit(jax.vmap(lambda q, y, J: validity.check_point(SPEC, q, y, J, th)))
     want = one(*(jnp.asarray(x, jnp.float32) for x in (q, y, J)))
     for field in ("valid", "reasons", "joint_margin", "fov_margin", "occlusion_margin", "singular_margin", "n_obstacle"):
         np.testing.assert_allclose(getattr(got, field), getattr(want, field), rtol=1e-6, err_msg=field)

@@ -15,17 +15,14 @@ A visual-motor point ``(q, y)`` is free when every margin clears its safety marg
 * conditioning: the smallest singular value of the target rows of the local
   Jacobian, px/rad, when one is given.
 
-A point is free iff ``margin >= threshold`` for each (so exactly on the safety
-margin is free). Margins are never NaN: where a margin cannot be computed it is
-``UNDECIDED_PX`` (a missing target point makes ``fov_margin`` that value; no
-delivered target point or fewer than 3 obstacle points make ``occlusion_margin``
-that value), and where a constraint does not apply it is ``UNBOUNDED`` (no obstacle
-in the scene, no Jacobian given). The ``FOV`` bit is decided on the delivered
-target points alone; a missing one sets ``MISSING``.
+A point is free iff ``margin >= threshold`` for each (exactly on the safety margin is
+free). Margins are never NaN: ``UNDECIDED_PX`` where one cannot be computed (``fov_margin``
+when a target point is missing; ``occlusion_margin`` with no target point or < 3 obstacle
+points), ``UNBOUNDED`` where a constraint does not apply (no obstacle, no Jacobian). The
+``FOV`` bit is decided on the delivered target points alone; a missing one sets ``MISSING``.
 
-Kernels are written for one example (shapes below); ``check_points`` and
-``check_edges`` are the batched, jitted entry points (one compilation per spec,
-batch size, ``L`` and presence of Jacobians; pad batches to fixed buckets).
+Kernels are for one example; ``check_points`` and ``check_edges`` are the batched,
+jitted entry points: one compilation per spec, batch size, L and presence of Jacobians.
 
 References:
   A. Shademan, M. Jagersand, Robust sampling-based planning for vision-based
@@ -37,6 +34,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -85,8 +83,7 @@ class EdgeValidity:
     Attributes:
       valid:            all L points free                                (B,)
       first_invalid:    fraction t of the first occupied point; 1.0 when valid (B,)
-      last_valid:       fraction t of the last free point before it (OMPL
-                        ``lastValid``); 1.0 when valid, 0.0 when t=0 fails (B,)
+      last_valid:       t of the last free point before it (OMPL lastValid); 1.0 if valid (B,)
       reasons:          union of the reason bits along the edge, int32   (B,)
       first_reasons:    reason bits at the first occupied point, int32   (B,)
       joint_margin:     smallest joint margin along the edge, rad        (B,)
@@ -106,6 +103,24 @@ class EdgeValidity:
     singular_margin: jax.Array
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Thresholds:
+    """Safety margins a point must clear (traced: changing them never recompiles).
+
+    Attributes:
+      margin_px:    FOV and occlusion margins below this are occupied, px
+      margin_rad:   joint margins below this are occupied, rad
+      min_singular: singular margins below this are occupied, px/rad
+      min_obstacle: fewer delivered obstacle points than this make occlusion undecidable
+    """
+
+    margin_px: jax.Array
+    margin_rad: jax.Array
+    min_singular: jax.Array
+    min_obstacle: jax.Array
+
+
 def joint_margin(q: jax.Array, q_low: jax.Array, q_high: jax.Array) -> jax.Array:
     """Distance to the nearest joint limit, negative outside the limits.
 
@@ -121,9 +136,7 @@ def joint_margin(q: jax.Array, q_low: jax.Array, q_high: jax.Array) -> jax.Array
 
 
 def fov_margin(s: jax.Array, image_size: tuple[int, int]) -> jax.Array:
-    """Smallest distance of a delivered target point to the image border.
-
-    Per point ``min(u, W - u, v, H - v)``: 0 on the border, negative outside.
+    """Smallest ``min(u, W - u, v, H - v)`` over the delivered target points: 0 on the border, < 0 outside.
 
     Args:
       s:          target points, NaN pair = missing                (nt, 2)
@@ -137,23 +150,24 @@ def fov_margin(s: jax.Array, image_size: tuple[int, int]) -> jax.Array:
     return jnp.min(jnp.where(delivered(s), per, UNBOUNDED))
 
 
-def occlusion_margin(s: jax.Array, o: jax.Array) -> tuple[jax.Array, jax.Array]:
+def occlusion_margin(s: jax.Array, o: jax.Array, min_obstacle=3) -> tuple[jax.Array, jax.Array]:
     """Signed distance between the target's and the obstacle's image hulls.
 
     Args:
-      s: target points, NaN pair = missing                         (nt, 2)
-      o: obstacle points, NaN pair = not delivered                 (nob, 2)
+      s:            target points, NaN pair = missing              (nt, 2)
+      o:            obstacle points, NaN pair = not delivered      (nob, 2)
+      min_obstacle: fewest delivered obstacle points that decide   ()
 
     Returns:
-      margin, px: ``UNDECIDED_PX`` when no target point or fewer than 3
-      obstacle points are delivered; ``UNBOUNDED`` when nob == 0    ()
+      margin, px: ``UNDECIDED_PX`` when no target point or fewer than
+      ``min_obstacle`` obstacle points are delivered; ``UNBOUNDED`` when nob == 0 ()
       delivered obstacle points, int32                              ()
     """
     if o.shape[0] == 0:
         return jnp.asarray(UNBOUNDED, s.dtype), jnp.int32(0)
     n_ob = jnp.sum(delivered(o)).astype(jnp.int32)
     sd = signed_distance(s, o)
-    ok = (n_ob >= 3) & jnp.any(delivered(s))
+    ok = (n_ob >= min_obstacle) & (n_ob > 0) & jnp.any(delivered(s))
     return jnp.where(ok, sd, UNDECIDED_PX), n_ob
 
 
@@ -173,7 +187,7 @@ def singular_margin(J: jax.Array) -> jax.Array:
     return jnp.where(finite, jnp.sqrt(jnp.maximum(lam, 0.0)), 0.0)
 
 
-def check_point(spec: Spec, q, y, J, margin_px, margin_rad, min_singular) -> PointValidity:
+def check_point(spec: Spec, q, y, J, th: Thresholds) -> PointValidity:
     """Margins, validity and reasons of one visual-motor point (unbatched kernel).
 
     Args:
@@ -181,9 +195,7 @@ def check_point(spec: Spec, q, y, J, margin_px, margin_rad, min_singular) -> Poi
       q:            joint angles, rad                              (nq,)
       y:            readings, NaN pair = not delivered             (ny,)
       J:            local Jacobian or None                         (ny, nq) or (ns, nq)
-      margin_px:    pixel safety margin (FOV, occlusion)           ()
-      margin_rad:   joint-limit safety margin                      ()
-      min_singular: smallest allowed singular value                ()
+      th:           the safety margins
 
     Returns:
       PointValidity with scalar fields.
@@ -194,15 +206,15 @@ def check_point(spec: Spec, q, y, J, margin_px, margin_rad, min_singular) -> Poi
     missing = ~jnp.all(delivered(s))
     jm = joint_margin(q, lo, hi)
     fov = fov_margin(s, spec.image_size)
-    occ, n_ob = occlusion_margin(s, o)
+    occ, n_ob = occlusion_margin(s, o, th.min_obstacle)
     sig = jnp.asarray(UNBOUNDED, q.dtype) if J is None else singular_margin(J[: spec.ns])
     bit = lambda flag, r: jnp.where(flag, jnp.int32(r.value), jnp.int32(0))  # noqa: E731
     reasons = (
-        bit(jm < margin_rad, Reason.JOINT_LIMIT)
-        | bit(fov < margin_px, Reason.FOV)
-        | bit(occ < margin_px, Reason.OCCLUSION)
+        bit(jm < th.margin_rad, Reason.JOINT_LIMIT)
+        | bit(fov < th.margin_px, Reason.FOV)
+        | bit(occ < th.margin_px, Reason.OCCLUSION)
         | bit(missing, Reason.MISSING)
-        | bit(sig < min_singular, Reason.SINGULAR)
+        | bit(sig < th.min_singular, Reason.SINGULAR)
     )
     return PointValidity(
         valid=reasons == 0,
@@ -239,12 +251,10 @@ def edge_points(q_a, y_a, J_a, q_b, y_b, J_b, L: int):
     return t, q_t, y_t, J_t
 
 
-def check_edge(spec, q_a, y_a, J_a, q_b, y_b, J_b, margin_px, margin_rad, min_singular, L, singular):
+def check_edge(spec, q_a, y_a, J_a, q_b, y_b, J_b, th: Thresholds, L: int, singular: bool):
     """Validity of one edge at L interpolated points (unbatched kernel; see ``edge_points``)."""
     t, q_t, y_t, J_t = edge_points(q_a, y_a, J_a, q_b, y_b, J_b, L)
-    pv = jax.vmap(lambda q, y, J: check_point(spec, q, y, J if singular else None, margin_px, margin_rad, min_singular))(
-        q_t, y_t, J_t
-    )
+    pv = jax.vmap(lambda q, y, J: check_point(spec, q, y, J if singular else None, th))(q_t, y_t, J_t)
     valid = jnp.all(pv.valid)
     k = jnp.argmin(pv.valid)  # first False (0 when all valid, masked below)
     union = jax.lax.reduce(pv.reasons, jnp.int32(0), jax.lax.bitwise_or, (0,))
@@ -279,36 +289,34 @@ def _batched(kernel, *args):
     return jax.tree.map(lambda x: x.reshape((k * chunk,) + x.shape[2:])[:B], out)
 
 
-def _check_points_impl(spec, q, y, J, margin_px, margin_rad, min_singular):
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _check_points_jit(spec, q, y, J, th):
     _TRACES["check_points"] += 1
-    return _batched(lambda q, y, J: check_point(spec, q, y, J, margin_px, margin_rad, min_singular), q, y, J)
+    return _batched(lambda q, y, J: check_point(spec, q, y, J, th), q, y, J)
 
 
-def _check_edges_impl(spec, q_a, y_a, J_a, q_b, y_b, J_b, margin_px, margin_rad, min_singular, L, singular):
+@functools.partial(jax.jit, static_argnames=("spec", "L", "singular"))
+def _check_edges_jit(spec, q_a, y_a, J_a, q_b, y_b, J_b, th, L, singular):
     _TRACES["check_edges"] += 1
-    kernel = lambda qa, ya, Ja, qb, yb, Jb: check_edge(  # noqa: E731
-        spec, qa, ya, Ja, qb, yb, Jb, margin_px, margin_rad, min_singular, L, singular
-    )
+    kernel = lambda qa, ya, Ja, qb, yb, Jb: check_edge(spec, qa, ya, Ja, qb, yb, Jb, th, L, singular)  # noqa: E731
     return _batched(kernel, q_a, y_a, J_a, q_b, y_b, J_b)
 
 
-_check_points_jit = jax.jit(_check_points_impl, static_argnames=("spec",))
-_check_edges_jit = jax.jit(_check_edges_impl, static_argnames=("spec", "L", "singular"))
-
-
-def _array(name, x, shape, allowed_rows=None):
-    """x as a float array of the given batched shape, or a ValueError naming the problem."""
-    if not isinstance(x, jax.Array):
-        x = jnp.asarray(x, dtype=jnp.result_type(float))
-    elif not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.result_type(float))
-    ok = x.ndim == len(shape) and all(e is None or e == a for e, a in zip(shape, x.shape))
-    if allowed_rows is not None and x.ndim == 3:
-        ok = ok or (x.shape[0] == shape[0] and x.shape[1] in allowed_rows and x.shape[2] == shape[2])
-    if not ok:
-        want = "(" + ", ".join("B" if e is None else str(e) for e in shape) + ")"
-        raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+def _array(name, x, shape, rows=()):
+    """x as a float array of the batched shape (``rows``: other allowed sizes of axis 1), or a ValueError."""
+    x = jnp.asarray(x)
+    x = x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+    want = list(shape)
+    if x.ndim == len(want) and x.shape[1] in rows:
+        want[1] = x.shape[1]
+    if x.ndim != len(want) or any(e is not None and e != a for e, a in zip(want, x.shape)):
+        raise ValueError(f"{name} must have shape ({', '.join('B' if e is None else str(e) for e in shape)}), got {x.shape}")
     return x
+
+
+def _thresholds(margin_px, margin_rad, min_singular, min_obstacle) -> Thresholds:
+    px, rad, sig = (jnp.asarray(v, jnp.result_type(float)) for v in (margin_px, margin_rad, min_singular))
+    return Thresholds(px, rad, sig, jnp.asarray(min_obstacle, jnp.int32))
 
 
 def _spec_check(spec):
@@ -317,7 +325,7 @@ def _spec_check(spec):
 
 
 def check_points(
-    spec: Spec, q, y, *, J=None, margin_px=5.0, margin_rad=0.05, min_singular=DEFAULT_MIN_SINGULAR
+    spec: Spec, q, y, *, J=None, margin_px=5.0, margin_rad=0.05, min_singular=DEFAULT_MIN_SINGULAR, min_obstacle=3
 ) -> PointValidity:
     """Margins, validity and reasons for a batch of visual-motor points (jitted).
 
@@ -329,6 +337,7 @@ def check_points(
       margin_px:    pixel safety margin for FOV and occlusion
       margin_rad:   joint-limit safety margin
       min_singular: SINGULAR when the target Jacobian's sigma_min is below this, px/rad
+      min_obstacle: OCCLUSION (undecidable) with fewer delivered obstacle points (issue 4: 3)
 
     Returns:
       PointValidity, fields (B,).
@@ -340,13 +349,14 @@ def check_points(
     q = _array("q", q, (None, spec.nq))
     y = _array("y", y, (q.shape[0], spec.ny))
     if J is not None:
-        J = _array("J", J, (q.shape[0], spec.ny, spec.nq), allowed_rows=(spec.ny, spec.ns))
-    return _check_points_jit(spec, q, y, J, margin_px, margin_rad, min_singular)
+        J = _array("J", J, (q.shape[0], spec.ny, spec.nq), rows=(spec.ny, spec.ns))
+    th = _thresholds(margin_px, margin_rad, min_singular, min_obstacle)
+    return _check_points_jit(spec, q, y, J, th)
 
 
 def check_edges(
     spec: Spec, q_a, y_a, J_a, q_b, y_b=None, J_b=None, *, L: int = 16, margin_px=5.0, margin_rad=0.05,
-    min_singular=DEFAULT_MIN_SINGULAR, singular: bool = False,
+    min_singular=DEFAULT_MIN_SINGULAR, min_obstacle=3, singular: bool = False,
 ) -> EdgeValidity:
     """Validity of B edges, each checked at L points with readings predicted by Jacobians (jitted).
 
@@ -363,7 +373,7 @@ def check_edges(
       J_b:       Jacobian at the end, or None                       (B, ny, nq)
       L:         interpolated points per edge (static, >= 2)
       singular:  also test the (interpolated) Jacobian's conditioning (static)
-      margin_px, margin_rad, min_singular: as in ``check_points``
+      margin_px, margin_rad, min_singular, min_obstacle: as in ``check_points``
 
     Returns:
       EdgeValidity, fields (B,).
@@ -381,11 +391,10 @@ def check_edges(
     q_b = _array("q_b", q_b, (B, spec.nq))
     y_b = None if y_b is None else _array("y_b", y_b, (B, spec.ny))
     J_b = None if J_b is None else _array("J_b", J_b, (B, spec.ny, spec.nq))
-    return _check_edges_jit(spec, q_a, y_a, J_a, q_b, y_b, J_b, margin_px, margin_rad, min_singular, int(L), singular)
+    th = _thresholds(margin_px, margin_rad, min_singular, min_obstacle)
+    return _check_edges_jit(spec, q_a, y_a, J_a, q_b, y_b, J_b, th, int(L), singular)
 
 
-__all__ = [
-    "UNDECIDED_PX", "UNBOUNDED", "DEFAULT_MIN_SINGULAR", "PointValidity", "EdgeValidity",
-    "joint_margin", "fov_margin", "occlusion_margin", "singular_margin", "check_point",
-    "edge_points", "check_edge", "check_points", "check_edges",
-]
+__all__ = ["UNDECIDED_PX", "UNBOUNDED", "DEFAULT_MIN_SINGULAR", "PointValidity", "EdgeValidity", "Thresholds",
+           "joint_margin", "fov_margin", "occlusion_margin", "singular_margin", "check_point", "edge_points",
+           "check_edge", "check_points", "check_edges"]
