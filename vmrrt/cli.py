@@ -39,9 +39,16 @@ def _common(p):
     p.add_argument("--json", metavar="PATH", help="write one JSON object here")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage dump): ``vmrrt: error: ...``, exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"vmrrt: error: {message} (see 'vmrrt --help')\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vmrrt", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="vmrrt", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     d = sub.add_parser("demo", help="the flagship scene end to end, figures to results/demo/")
     d.add_argument("--out", default="results/demo")
     d.add_argument("--seed", type=int, default=0)
