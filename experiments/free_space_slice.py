@@ -31,29 +31,40 @@ from vmrrt.validity import check_points  # noqa: E402
 from vmrrt.world import World  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# Display classes, in priority order when a point has several reasons.
+# Display classes (name, colour); a point with several reasons shows the first of PRIORITY.
 CLASSES = (
-    ("free", None, "#f4f4f4"),
-    ("joint limit", Reason.JOINT_LIMIT, "#444444"),
-    ("field of view", Reason.FOV, "#7fb3d5"),
-    ("occlusion", Reason.OCCLUSION, "#e67e22"),
-    ("missing reading", Reason.MISSING, "#c0392b"),
-    ("singular", Reason.SINGULAR, "#8e44ad"),
+    ("free", "#f4f4f4"),
+    ("joint limit", "#444444"),
+    ("field of view", "#7fb3d5"),
+    ("occlusion", "#e67e22"),
+    ("missing reading", "#c0392b"),
+    ("occlusion undecidable (< 3 obstacle points)", "#f5cba7"),
+    ("singular", "#8e44ad"),
 )
+PRIORITY = ("joint limit", "field of view", "occlusion", "missing reading",
+            "occlusion undecidable (< 3 obstacle points)", "singular")
 
 
-def classify(reasons: np.ndarray, no_target: np.ndarray | None = None) -> np.ndarray:
-    """Index into CLASSES of the highest-priority reason of each bit set (0 = free).
+def classify(reasons: np.ndarray, undecidable: np.ndarray | None = None) -> np.ndarray:
+    """Index into CLASSES for each reason bit set (0 = free).
 
-    Where no target point is delivered at all (``no_target``), the class is "missing reading"
-    (occlusion is then undecidable too, but the cause is that the target is not seen).
+    ``undecidable`` (bool per point) splits OCCLUSION into the decided test (hull margin) and
+    the rule for fewer than ``min_obstacle`` delivered obstacle points.
     """
+    undecidable = np.zeros(reasons.shape, bool) if undecidable is None else undecidable
+    occ = (reasons & Reason.OCCLUSION) != 0
+    has = {
+        "joint limit": (reasons & Reason.JOINT_LIMIT) != 0,
+        "field of view": (reasons & Reason.FOV) != 0,
+        "occlusion": occ & ~undecidable,
+        "missing reading": (reasons & Reason.MISSING) != 0,
+        "occlusion undecidable (< 3 obstacle points)": occ & undecidable,
+        "singular": (reasons & Reason.SINGULAR) != 0,
+    }
+    names = [n for n, _ in CLASSES]
     out = np.zeros(reasons.shape, int)
-    for k in range(len(CLASSES) - 1, 0, -1):
-        out = np.where(reasons & int(CLASSES[k][1]), k, out)
-    if no_target is not None:
-        missing = [k for k, (_, r, _) in enumerate(CLASSES) if r == Reason.MISSING][0]
-        out = np.where(no_target & (out != 1), missing, out)  # joint limits still show
+    for name in reversed(PRIORITY):
+        out = np.where(has[name], names.index(name), out)
     return out
 
 
@@ -108,6 +119,7 @@ def main(argv=None):
     p.add_argument("--n", type=int, default=120, help="grid points per joint")
     p.add_argument("--margin-px", type=float, default=5.0)
     p.add_argument("--margin-rad", type=float, default=0.05)
+    p.add_argument("--min-obstacle", type=int, default=3, help="fewest delivered obstacle points that decide occlusion")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(ROOT, "results", "free_space_slice.png"))
     a = p.parse_args(argv)
@@ -125,16 +137,15 @@ def main(argv=None):
     shape = (a.n, a.n)
 
     y = world.observe(jax.random.key(a.seed), q).y  # noise-free: the world was made with noise_px=0
-    no_target = np.all(np.isnan(np.asarray(y)[:, : spec.ns]), 1)
     J = world.jacobian(q)
-    res = check_points(spec, q, y, J=J, margin_px=a.margin_px, margin_rad=a.margin_rad)
+    res = check_points(spec, q, y, J=J, margin_px=a.margin_px, margin_rad=a.margin_rad, min_obstacle=a.min_obstacle)
     planner = np.asarray(res.reasons)
     truth = ground_truth(world, q, a.margin_rad)
 
-    cmap = ListedColormap([c for _, _, c in CLASSES])
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), sharey=True, constrained_layout=True)
-    titles = (f"planner: image-space validity ({a.margin_px:g} px, {a.margin_rad:g} rad)", "ground truth (3D ray casting)")
-    classes = (classify(planner, no_target), classify(truth))
+    cmap = ListedColormap([c for _, c in CLASSES])
+    fig, axes = plt.subplots(1, 2, figsize=(14, 5.4), sharey=True, constrained_layout=True)
+    titles = (f"planner: image-space validity ({a.margin_px:g} px, {a.margin_rad:g} rad, >= {a.min_obstacle} obstacle pts)", "ground truth (3D ray casting)")
+    classes = (classify(planner, np.asarray(res.n_obstacle) < a.min_obstacle), classify(truth))
     for ax, cls, title in zip(axes, classes, titles):
         ax.imshow(cls.reshape(shape), origin="lower", cmap=cmap, vmin=-0.5, vmax=len(CLASSES) - 0.5,
                   extent=(r0[0], r0[1], r1[0], r1[1]), aspect="auto", interpolation="nearest")
@@ -152,7 +163,7 @@ def main(argv=None):
     axes[0].set_ylabel(f"J{j1 + 1} (rad)")
     fixed = ", ".join(f"J{k + 1}={scene.start_q[k]:.2f}" for k in range(spec.nq) if k not in (j0, j1))
     fig.suptitle(f"{scene.name}: free and occupied space, {fixed}")
-    handles = [Patch(color=c, label=n) for n, _, c in CLASSES] + axes[0].get_legend_handles_labels()[0]
+    handles = [Patch(color=c, label=n) for n, c in CLASSES] + axes[0].get_legend_handles_labels()[0]
     fig.legend(handles=handles, loc="outside right center")
     os.makedirs(os.path.dirname(a.out), exist_ok=True)
     fig.savefig(a.out, dpi=120)
@@ -161,15 +172,16 @@ def main(argv=None):
     flagged = (planner & (Reason.OCCLUSION | Reason.MISSING)) != 0
     summary = dict(
         scene=scene.name, joints=[j0, j1], n=a.n, seed=a.seed, margin_px=a.margin_px, margin_rad=a.margin_rad,
+        min_obstacle=a.min_obstacle,
         device=str(jax.devices()[0]),
         ranges=[list(map(float, r0)), list(map(float, r1))],
-        planner_fraction={n: float(np.mean(classes[0] == k)) for k, (n, _, _) in enumerate(CLASSES)},
-        truth_fraction={n: float(np.mean(classes[1] == k)) for k, (n, _, _) in enumerate(CLASSES)},
+        planner_fraction={n: float(np.mean(classes[0] == k)) for k, (n, _) in enumerate(CLASSES)},
+        truth_fraction={n: float(np.mean(classes[1] == k)) for k, (n, _) in enumerate(CLASSES)},
         missed_occlusions=int(np.sum(occ_true & ~flagged)),
         truly_free=int(np.sum(truth == 0)),
         truly_free_flagged_by=dict(
-            fewer_than_3_obstacle_points=int(np.sum((truth == 0) & (np.asarray(res.n_obstacle) < 3))),
-            occlusion_margin=int(np.sum((truth == 0) & (np.asarray(res.n_obstacle) >= 3) & ((planner & Reason.OCCLUSION) != 0))),
+            fewer_than_min_obstacle_points=int(np.sum((truth == 0) & (np.asarray(res.n_obstacle) < a.min_obstacle))),
+            occlusion_margin=int(np.sum((truth == 0) & (np.asarray(res.n_obstacle) >= a.min_obstacle) & ((planner & Reason.OCCLUSION) != 0))),
             missing=int(np.sum((truth == 0) & ((planner & Reason.MISSING) != 0))),
             fov=int(np.sum((truth == 0) & ((planner & Reason.FOV) != 0))),
             any=int(np.sum((truth == 0) & (planner != 0))),
