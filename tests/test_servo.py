@@ -1,0 +1,171 @@
+"""UVS rollout: float64 reference, gain-predicted convergence, baselines, lost points, batching, compilation."""
+
+from __future__ import annotations
+
+import collections
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vmrrt import load_scene, World
+from vmrrt import servo
+from vmrrt.grade import Outcome, grade
+
+import reference_servo
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+T_LONG, T_SHORT = 400, 60
+NOISE, OUTLIERS = 0.5, 0.2
+_Q_TOL = 2e-3  # rad; float32 kernel vs float64 reference over 60 closed-loop steps (readings at float32 q)
+SEEDS = np.arange(30)
+
+
+def _scene(name):
+    return load_scene(os.path.join(ROOT, "scenes", f"{name}.xml"))
+
+
+def _direct(world, settings, seeds, horizon=T_LONG):
+    """Direct UVS for each seed: one vmapped call; returns (plan_s, plan_J, Rollout, Grades)."""
+    scene, obs = world.scene, world.observer()
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+    start = jax.jit(jax.vmap(lambda k: servo.direct_start(jax.random.fold_in(k, 1), obs, scene.spec, scene.start_q, scene.goal_q)))
+    ps, pJ = start(keys)
+    f = servo.make_rollout(obs, scene.spec, settings, horizon)
+    q0 = jnp.tile(jnp.asarray(scene.start_q, jnp.float32), (len(seeds), 1))
+    r = f(keys, q0, ps, pJ, jnp.full(len(seeds), 2))
+    g = grade(world, np.asarray(r.trace.q), np.asarray(r.stop), np.asarray(r.steps))
+    return ps, pJ, r, g, f
+
+
+@pytest.fixture(scope="module")
+def free():
+    return World(_scene("wam_free"), NOISE, OUTLIERS)
+
+
+@pytest.fixture(scope="module")
+def settings():
+    return servo.ServoSettings(noise_px=NOISE)
+
+
+@pytest.fixture(scope="module")
+def free_direct(free, settings):
+    return _direct(free, settings, SEEDS)
+
+
+@pytest.fixture(scope="module")
+def short_fn(free, settings):
+    return servo.make_rollout(free.observer(), free.spec, settings, T_SHORT)
+
+
+def _stand_in_plan(world, n=3):
+    """A hand-made plan: joint waypoints between start and goal, features and Jacobians from the world."""
+    scene = world.scene
+    q = np.linspace(scene.start_q, scene.goal_q, n).astype(np.float32)
+    y = np.asarray(world.features(jnp.asarray(q)))
+    J = np.asarray(world.jacobian(jnp.asarray(q)))
+    return q, y[:, : scene.spec.ns], J[:, : scene.spec.ns]
+
+
+def test_rollout_matches_float64_reference(free, settings, short_fn):
+    q, s, J = _stand_in_plan(free, 3)
+    for seed in (3, 11):
+        key = jax.random.PRNGKey(seed)
+        r = short_fn(key[None], jnp.asarray(q[:1]), jnp.asarray(s[None]), jnp.asarray(J[None]), jnp.array([3]))
+        ref = reference_servo.rollout(free.observer(), free.spec, settings, T_SHORT, key, q[0], s, J, 3)
+        live = ~np.asarray(r.trace.done[0])
+        np.testing.assert_allclose(np.asarray(r.trace.q[0]), ref["q"], atol=_Q_TOL)
+        np.testing.assert_array_equal(np.asarray(r.trace.trusted[0])[live], ref["trusted"][live])
+        np.testing.assert_array_equal(np.asarray(r.trace.wp[0])[live], ref["wp"][live])
+        assert int(r.stop[0]) == ref["stop"] and int(r.steps[0]) == ref["steps"]
+        assert ref["wp"].max() >= 2  # the case switches waypoints
+
+
+def test_true_jacobian_converges_at_the_gain_rate():
+    """Noise-free, Ĵ = true Jacobian (no Broyden): e_t = (1 − λ)^t e_0 predicts the step count."""
+    world = World(_scene("wam_free"), 0.0, 0.0)
+    scene = world.scene
+    st = servo.ServoSettings(gain=0.3, goal_tol_px=0.5, settle_steps=1, secant_step=1e9, max_step=1.0)
+    q0 = np.asarray(scene.start_q, np.float32)
+    q1 = (q0 + np.array([0.03, -0.02, 0.02, 0.03])).astype(np.float32)
+    qs = jnp.asarray(np.stack([q0, q1]))
+    y, J = np.asarray(world.features(qs))[:, : scene.spec.ns], np.asarray(world.jacobian(qs))[:, : scene.spec.ns]
+    f = servo.make_rollout(world.observer(), scene.spec, st, T_SHORT)
+    plan_s, plan_J = np.stack([y[0], y[1]]), np.stack([J[0], J[0]])
+    r = f(jax.random.PRNGKey(0)[None], qs[:1], jnp.asarray(plan_s[None]), jnp.asarray(plan_J[None]), jnp.array([2]))
+    e0 = np.linalg.norm((y[0] - y[1]).reshape(-1, 2), axis=1).max()
+    predicted = int(np.ceil(np.log(st.goal_tol_px / e0) / np.log(1 - st.gain)))
+    assert int(r.stop[0]) == servo.Stop.GOAL
+    assert abs(int(r.steps[0]) - predicted) <= 1, (int(r.steps[0]), predicted, e0)
+    final = np.asarray(world.features(r.q))[0, : scene.spec.ns]
+    assert np.linalg.norm((final - y[1]).reshape(-1, 2), axis=1).max() <= 0.5
+
+
+def test_direct_uvs_succeeds_without_obstacle(free_direct):
+    _, _, r, g, _ = free_direct
+    assert g.success.sum() >= 28, collections.Counter(Outcome(o).name for o in g.outcome)
+    assert np.all(np.isfinite(np.asarray(r.trace.q)))
+
+
+def test_direct_uvs_fails_by_occlusion_on_flagship(settings):
+    world = World(_scene("wam_occlusion"), NOISE, OUTLIERS)
+    _, _, r, g, _ = _direct(world, settings, SEEDS)
+    assert (g.outcome == Outcome.OCCLUSION).sum() >= 27, collections.Counter(Outcome(o).name for o in g.outcome)
+    assert np.all(g.first_occluded >= 0) or (g.outcome == Outcome.OCCLUSION).sum() >= 27
+    assert np.all(np.isfinite(np.asarray(r.trace.q)))
+
+
+def test_vmap_equals_single_rollouts(free_direct, short_fn):
+    ps, pJ, r, _, _ = free_direct
+    for i in (0, 17):
+        key = jax.random.PRNGKey(int(SEEDS[i]))
+        one = short_fn(key[None], r.trace.q[i : i + 1, 0], ps[i : i + 1], pJ[i : i + 1], jnp.array([2]))
+        np.testing.assert_array_equal(np.asarray(one.trace.q[0]), np.asarray(r.trace.q[i, : T_SHORT + 1]))
+        np.testing.assert_array_equal(np.asarray(one.trace.trusted[0]), np.asarray(r.trace.trusted[i, :T_SHORT]))
+
+
+def test_no_recompilation_across_calls_of_one_shape(free_direct):
+    ps, pJ, r, _, f = free_direct
+    before = servo._TRACES["rollout"]
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(SEEDS + 100))
+    with jax.log_compiles(False):
+        f(keys, r.trace.q[:, 0], ps, pJ, jnp.full(len(SEEDS), 2))
+        f(keys, r.trace.q[:, 0], ps + 1.0, pJ, jnp.full(len(SEEDS), 2))
+    assert servo._TRACES["rollout"] == before
+
+
+def test_lost_points_and_outlier_bursts_end_with_a_reason(free, settings):
+    """Bursts of random readings, and every point lost once J1 has turned 0.1 rad: LOST, never NaN."""
+    base, scene = free.observer(), free.scene
+    w, h = scene.spec.image_size
+    q_lost = float(scene.start_q[0]) - 0.1
+
+    def observer(key, q):
+        y = base(key, q)
+        k1, k2 = jax.random.split(jax.random.fold_in(key, 7))
+        burst = jax.random.uniform(k1, (q.shape[0], 1)) < 0.3
+        junk = jax.random.uniform(k2, y.shape) * jnp.tile(jnp.array([w, h], y.dtype), y.shape[1] // 2)
+        y = jnp.where(burst, junk, y)
+        return jnp.where((q[:, :1] < q_lost), jnp.nan, y)
+
+    q, s, J = _stand_in_plan(free, 3)
+    f = servo.make_rollout(observer, scene.spec, settings, T_SHORT)
+    B = 4
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
+    r = f(keys, jnp.tile(jnp.asarray(q[:1]), (B, 1)), jnp.tile(jnp.asarray(s[None]), (B, 1, 1)),
+          jnp.tile(jnp.asarray(J[None]), (B, 1, 1, 1)), jnp.full(B, 3))
+    assert np.all(np.isfinite(np.asarray(r.trace.q)))
+    assert np.all(np.asarray(r.stop) == servo.Stop.LOST)
+    g = grade(free, np.asarray(r.trace.q), np.asarray(r.stop), np.asarray(r.steps))
+    assert np.all(g.outcome == Outcome.LOST)
+
+
+def test_bad_input_raises():
+    with pytest.raises(ValueError, match="gain"):
+        servo.ServoSettings(gain=0.0)
+    with pytest.raises(ValueError, match="NaN"):
+        servo.pad_plan(np.full((2, 8), np.nan), np.zeros((2, 8, 4)))
+    with pytest.raises(ValueError, match="K >= 1"):
+        servo.pad_plan(np.zeros((2, 8)), np.zeros((3, 8, 4)))

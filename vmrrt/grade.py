@@ -1,0 +1,189 @@
+"""Ground-truth grading of servo rollouts: what really happened, from the true joint trajectory.
+
+World side only: noise-free features, ray-cast occlusion and C MuJoCo contacts of every
+configuration the robot passed through (``World.features``, ``World.occlusion``,
+``World.contacts``). The controller never sees any of it.
+
+A rollout succeeds when, at the end, the largest per-point true error against the true
+goal features is at most ``SUCCESS_PX``, and on the way no target point was ever truly
+occluded or out of view, no joint limit was crossed and the arm touched nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vmrrt.geometry import signed_distance
+from vmrrt.servo import Stop
+
+SUCCESS_PX = 2.0  # largest per-point true final error of a success, px
+CHUNK = 4096  # configurations per ground-truth call: one compilation per world, whatever B and T
+BEHIND_PX = -1.0e4  # FOV margin of a configuration with a target point behind the camera
+
+
+class Outcome(enum.IntEnum):
+    """Outcome of one rollout; failures name the first thing that went wrong.
+
+    SUCCESS:     within ``SUCCESS_PX`` of the true goal features at the end, no event on the way.
+    OCCLUSION:   a target point was truly hidden (ray cast) at some step.
+    FOV:         a target point was truly outside the image (or behind the camera) at some step.
+    LOST:        the controller stopped with too few trusted target points (``Stop.LOST``).
+    JOINT_LIMIT: a joint crossed its limit.
+    CONTACT:     the arm touched the environment.
+    TIMEOUT:     no event, but not within ``SUCCESS_PX`` when the horizon ended.
+    INACCURATE:  the controller declared the goal reached, but the true error exceeds ``SUCCESS_PX``.
+
+    Events (OCCLUSION, FOV, JOINT_LIMIT, CONTACT) take precedence over LOST, TIMEOUT and
+    INACCURATE; among events the earliest wins, ties in the order CONTACT, JOINT_LIMIT,
+    OCCLUSION, FOV.
+    """
+
+    SUCCESS = 0
+    OCCLUSION = 1
+    FOV = 2
+    LOST = 3
+    JOINT_LIMIT = 4
+    CONTACT = 5
+    TIMEOUT = 6
+    INACCURATE = 7
+
+
+@dataclasses.dataclass(frozen=True)
+class Grades:
+    """Ground truth of B rollouts (numpy arrays, leading axis B).
+
+    Attributes:
+      outcome:             ``Outcome`` code                                          (B,)
+      success:             outcome is SUCCESS                                        (B,)
+      final_error_px:      largest per-point true error against the true goal, px    (B,)
+      steps:               motions made                                              (B,)
+      image_path_px:       summed mean per-point motion of the true target features  (B,)
+      joint_path_rad:      summed joint motion ‖Δq‖                                  (B,)
+      min_occlusion_margin_px: smallest true image occlusion margin (hull distance); +inf without obstacle (B,)
+      min_fov_margin_px:   smallest true FOV margin of the target points             (B,)
+      first_occluded:      first step with a target point truly hidden, −1 if never  (B,)
+      first_out_of_view:   first step with a target point truly out of view, −1      (B,)
+      first_joint_limit:   first step beyond a joint limit, −1                       (B,)
+      first_contact:       first step in contact, −1                                 (B,)
+      s_true:              true target features at each step                         (B, T+1, ns)
+      hidden:              target points truly hidden at each step                   (B, T+1, nt)
+    """
+
+    outcome: np.ndarray
+    success: np.ndarray
+    final_error_px: np.ndarray
+    steps: np.ndarray
+    image_path_px: np.ndarray
+    joint_path_rad: np.ndarray
+    min_occlusion_margin_px: np.ndarray
+    min_fov_margin_px: np.ndarray
+    first_occluded: np.ndarray
+    first_out_of_view: np.ndarray
+    first_joint_limit: np.ndarray
+    first_contact: np.ndarray
+    s_true: np.ndarray
+    hidden: np.ndarray
+
+
+@functools.lru_cache(maxsize=4)
+def _margin_fn(nt: int, nob: int):
+    def one(y):
+        p = y.reshape(-1, 2)
+        return signed_distance(p[:nt], p[nt:])
+
+    return jax.jit(jax.vmap(one))
+
+
+def _chunked(fn, q: np.ndarray) -> list[np.ndarray]:
+    """``fn`` over ``q`` (N, nq) in fixed chunks of ``CHUNK`` rows (the last one padded); outputs concatenated."""
+    n = len(q)
+    outs = []
+    for i in range(0, n, CHUNK):
+        part = q[i:i + CHUNK]
+        pad = np.concatenate([part, np.repeat(part[-1:], CHUNK - len(part), axis=0)])
+        res = fn(jnp.asarray(pad))
+        res = res if isinstance(res, tuple) else (res,)
+        outs.append([np.asarray(r)[: len(part)] for r in res])
+    return [np.concatenate(parts) for parts in zip(*outs)]
+
+
+def _first(flags: np.ndarray) -> np.ndarray:
+    """First True index along axis 1, −1 where none: (B, T) -> (B,)."""
+    any_ = flags.any(axis=1)
+    return np.where(any_, flags.argmax(axis=1), -1)
+
+
+def grade(world, q: np.ndarray, stop: np.ndarray, steps: np.ndarray, goal_q=None) -> Grades:
+    """Grades B rollouts from their true joint trajectories.
+
+    Args:
+      world:  the ``World`` the rollouts ran in
+      q:      true joint angles per step, q[:, 0] the start              (B, T+1, nq)
+      stop:   the controller's ``Stop`` codes                            (B,)
+      steps:  motions made                                               (B,)
+      goal_q: joint angles of the true goal (default the scene's ``goal`` keyframe) (nq,)
+
+    Returns:
+      ``Grades``.
+    """
+    q = np.asarray(q, np.float32)
+    spec, scene = world.spec, world.scene
+    if q.ndim != 3 or q.shape[2] != spec.nq:
+        raise ValueError(f"grade expects a joint trajectory of shape (B, T+1, {spec.nq}), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("the joint trajectory holds NaN or inf")
+    B, T1, nq = q.shape
+    nt, ns = spec.ntarget, spec.ns
+    goal_q = scene.goal_q if goal_q is None else np.asarray(goal_q)
+    s_goal = np.asarray(world.features(jnp.asarray(goal_q, jnp.float32)[None]))[0, :ns]
+    if not np.all(np.isfinite(s_goal)):
+        raise ValueError("the true goal features hold NaN: the target is behind the camera at the goal")
+
+    flat = q.reshape(B * T1, nq)
+    y = _chunked(world.features, flat)[0].astype(np.float64)
+    hidden = _chunked(world.occlusion, flat)[0][:, :nt].reshape(B, T1, nt)
+    s = y[:, :ns].reshape(B, T1, nt, 2)
+    w, h = spec.image_size
+    per = np.minimum(np.minimum(s[..., 0], w - s[..., 0]), np.minimum(s[..., 1], h - s[..., 1]))
+    fov = np.where(np.isfinite(per), per, BEHIND_PX).min(axis=-1)  # (B, T1)
+    if spec.nobstacle:
+        occ = _chunked(_margin_fn(nt, spec.nobstacle), y.astype(np.float32))[0].reshape(B, T1)
+    else:
+        occ = np.full((B, T1), np.inf)
+    lo, hi = spec.limits
+    beyond = np.any((q < lo) | (q > hi), axis=-1)
+    contact = world.contacts(q.reshape(B * T1, nq)).reshape(B, T1)
+
+    final = np.linalg.norm(s[:, -1] - s_goal.reshape(nt, 2), axis=-1)
+    final = np.where(np.isfinite(final), final, np.inf).max(axis=-1)
+    ds = np.linalg.norm(np.diff(s, axis=1), axis=-1)
+    image_path = np.where(np.isfinite(ds), ds, 0.0).mean(axis=-1).sum(axis=-1)
+    joint_path = np.linalg.norm(np.diff(q.astype(np.float64), axis=1), axis=-1).sum(axis=-1)
+
+    firsts = {Outcome.CONTACT: _first(contact), Outcome.JOINT_LIMIT: _first(beyond),
+              Outcome.OCCLUSION: _first(hidden.any(-1)), Outcome.FOV: _first(fov < 0)}
+    stop = np.asarray(stop)
+    outcome = np.where(final <= SUCCESS_PX, Outcome.SUCCESS,
+                       np.where(stop == Stop.LOST, Outcome.LOST,
+                                np.where(stop == Stop.GOAL, Outcome.INACCURATE, Outcome.TIMEOUT)))
+    best = np.full(B, np.iinfo(np.int64).max)
+    for reason, first in firsts.items():  # priority order: earlier wins, ties keep the first listed
+        earlier = (first >= 0) & (first < best)
+        outcome = np.where(earlier, reason, outcome)
+        best = np.where(earlier, first, best)
+    outcome = outcome.astype(np.int32)
+    return Grades(outcome=outcome, success=outcome == Outcome.SUCCESS, final_error_px=final,
+                  steps=np.asarray(steps), image_path_px=image_path, joint_path_rad=joint_path,
+                  min_occlusion_margin_px=occ.min(axis=1), min_fov_margin_px=fov.min(axis=1),
+                  first_occluded=firsts[Outcome.OCCLUSION], first_out_of_view=firsts[Outcome.FOV],
+                  first_joint_limit=firsts[Outcome.JOINT_LIMIT], first_contact=firsts[Outcome.CONTACT],
+                  s_true=s.reshape(B, T1, ns).astype(np.float32), hidden=hidden)
+
+
+__all__ = ["BEHIND_PX", "Grades", "Outcome", "SUCCESS_PX", "grade"]
