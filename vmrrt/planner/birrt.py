@@ -1,0 +1,465 @@
+"""The robust visual-motor BiRRT (RRT-Connect): one compiled device call per round, host trees.
+
+Each round draws ``batch`` samples and asks one compiled kernel (``_round_kernel``) for
+everything the host needs to grow both trees:
+
+1. a random configuration (uniform in the sampling box, or the other tree's root with
+   probability ``goal_bias``) matched to its nearest memory sample (a data point);
+2. the nearest node of the slot's tree in the metric ``|dq|^2 + (w |ds|)^2`` and the
+   extension end ``q_near + step * unit(q_rand - q_near)``, matched to its nearest memory
+   sample within ``match_radius``; that sample's own reading is labelled by the robust fit of
+   its neighbours, an outlier is replaced by its nearest inlier neighbour, or dropped;
+3. the edge check from the nearest node to the new data point (readings predicted by both
+   ends' Jacobians, validity with reasons at ``L`` points);
+4. the connect chain of the other tree: up to ``connect_steps`` steps from its nearest node
+   towards the new data point, each step a labelled data point and a checked edge.
+
+The host adds the valid nodes (RRT-Connect: extend one tree, connect the other; slots
+alternate the roles, so both trees grow every round), and where an extension end has no data
+nearby but is predicted free, makes exploratory orthogonal motions there through the
+observer; the next round retries those extensions on the new data.
+
+References:
+  S. M. LaValle, J. J. Kuffner, Randomized kinodynamic planning, IJRR 2001 (RRT-Connect);
+  A. Shademan, M. Jägersand, Robust sampling-based planning for vision-based control.
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vmrrt.estimate import estimate_jacobians, estimate_one
+from vmrrt.explore import explore
+from vmrrt.memory import Memory, knn
+from vmrrt.planner.settings import PlannerSettings
+from vmrrt.planner.tree import GOAL_ROW, START_ROW, Tree, TreeFull
+from vmrrt.types import Reason, Spec
+from vmrrt import validity
+from vmrrt.validity import check_edge, check_points
+
+OK, REPLACED, DROPPED, NODATA = 0, 1, 2, 3  # status of a data point match
+_STATS: collections.Counter = collections.Counter()  # kernel traces (tests read it)
+
+
+def _params(st: PlannerSettings) -> dict:
+    """The traced numbers of the round kernel (changing them never recompiles)."""
+    names = ("step", "goal_bias", "other_tree_bias", "local_bias", "local_sigma", "sample_radius", "match_radius", "image_weight", "fit_radius", "replace_radius",
+             "outlier_threshold", "outlier_min_px", "max_cond", "margin_px", "margin_rad", "min_singular")
+    return {n: np.float32(getattr(st, n)) for n in names}
+
+
+def _statics(st: PlannerSettings) -> tuple:
+    return (st.batch, st.connect_steps, st.k, st.estimator, st.n_subsets, st.n_iter, st.L)
+
+
+def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
+    """The per-round device function for one spec and static settings (see module docstring)."""
+    ns = spec.ns
+    est_kw = dict(estimator=estimator, n_subsets=n_subsets, n_iter=n_iter)
+
+    def datapoint(key, memory, q, p):
+        """Nearest memory sample within match_radius, labelled by the robust fit of its neighbours; (N, nq) queries.
+
+        A reading is an outlier when some point lies farther from the fit than
+        ``max(outlier_threshold * scale, outlier_min_px)``: the pixel floor keeps the label from
+        flagging the model's own curvature in neighbourhoods of nearly noise-free data.
+        """
+        m1 = knn(memory, q, 1, p["match_radius"])
+        r0, matched = m1.idx[:, 0], m1.mask[:, 0]
+        rows0 = jnp.maximum(r0, 0)
+        q0 = jnp.where(matched[:, None], memory.q[rows0], q)
+        y0 = jnp.where(matched[:, None], memory.y[rows0], jnp.nan)
+        nb = knn(memory, q0, k, p["fit_radius"], jnp.where(matched, r0, -1))  # the sample's neighbours, not itself
+        fitmask = nb.mask
+        keys = jax.random.split(key, q.shape[0])
+        est = jax.vmap(
+            lambda kk, qq, yy, ii, mm: estimate_one(kk, memory, qq, yy, ii, mm, p["outlier_threshold"], p["max_cond"],
+                                                    **est_kw)
+        )(keys, q0, y0, nb.idx, fitmask)
+        npts = spec.npts
+        tol = jnp.maximum(p["outlier_threshold"] * est["scale"], p["outlier_min_px"])  # (N, npts)
+        ok_pt = est["point_ok"]
+        d_own = jnp.linalg.norm((y0 - est["y_pred"]).reshape(-1, npts, 2), axis=-1)
+        readable = ok_pt & jnp.isfinite(d_own)
+        labelled = matched & jnp.any(readable, axis=1)
+        outlier = labelled & jnp.any(readable & (d_own > tol), axis=1)
+        rows = jnp.maximum(nb.idx, 0)
+        pred_k = est["y_pred"][:, None, :] + jnp.einsum("bij,bkj->bki", est["J"], memory.q[rows] - q0[:, None, :])
+        d_k = jnp.linalg.norm((memory.y[rows] - pred_k).reshape(q.shape[0], k, npts, 2), axis=-1)  # (N, k, npts)
+        read_k = ok_pt[:, None, :] & jnp.isfinite(d_k)
+        inlier_k = fitmask & jnp.any(read_k, axis=2) & jnp.all(~read_k | (d_k <= tol[:, None, :]), axis=2)
+        cand = inlier_k & (nb.dist <= p["replace_radius"])
+        has_rep = jnp.any(cand, axis=1)
+        rep = jnp.take_along_axis(nb.idx, jnp.argmax(cand, axis=1)[:, None], axis=1)[:, 0]
+        row = jnp.where(~matched, -1, jnp.where(outlier, jnp.where(has_rep, rep, -1), r0))
+        status = jnp.where(~matched, NODATA, jnp.where(outlier, jnp.where(has_rep, REPLACED, DROPPED), OK))
+        rr = jnp.maximum(row, 0)
+        use = row >= 0
+        node_q = jnp.where(use[:, None], memory.q[rr], q)
+        # where no data: the prediction, as a camera would deliver it (points outside the image missing)
+        w_img, h_img = spec.image_size
+        pp = est["y_pred"].reshape(-1, npts, 2)
+        inside = (pp[..., 0] >= 0) & (pp[..., 0] <= w_img) & (pp[..., 1] >= 0) & (pp[..., 1] <= h_img)
+        pred = jnp.where(inside[..., None], pp, jnp.nan).reshape(est["y_pred"].shape)
+        node_y = jnp.where(use[:, None], memory.y[rr], pred)
+        pred_known = jnp.all(ok_pt[:, : spec.ntarget], axis=1)
+        return dict(row=row, orig=jnp.where(matched, r0, -1), q=node_q, y=node_y, J=est["J"],
+                    status=status.astype(jnp.int32), pred_known=pred_known, labelled=labelled)
+
+    def nearest(tq, ty, tn, q, s, p):
+        """Nearest filled node of one tree to each query in |dq|^2 + (w |ds|)^2 (NaN image terms skipped)."""
+        dq2 = jnp.sum((q[:, None, :] - tq[None]) ** 2, axis=-1)
+        ds = s[:, None, :] - ty[None, :, :ns]
+        ds2 = jnp.sum(jnp.where(jnp.isfinite(ds), ds, 0.0) ** 2, axis=-1)
+        d2 = dq2 + (p["image_weight"] ** 2) * ds2
+        d2 = jnp.where(jnp.arange(tq.shape[0])[None] < tn, d2, jnp.inf)
+        return jnp.argmin(d2, axis=1).astype(jnp.int32)
+
+    def edges(qa, ya, Ja, qb, yb, Jb, p):
+        if hasattr(validity, "Thresholds"):  # check_edge(spec, ..., th, L, singular)
+            th = validity.Thresholds(p["margin_px"], p["margin_rad"], p["min_singular"], jnp.int32(3))
+            f = lambda *a: check_edge(spec, *a, th, L, True)  # noqa: E731
+        else:  # check_edge(spec, ..., margin_px, margin_rad, min_singular, L, singular)
+            f = lambda *a: check_edge(spec, *a, p["margin_px"], p["margin_rad"], p["min_singular"], L, True)  # noqa: E731
+        return jax.vmap(f)(qa, ya, Ja, qb, yb, Jb)
+
+    def run(memory, tq, ty, tJ, tn, key, box_lo, box_hi, roots, slot_q, slot_forced, slot_which, p):
+        _STATS["round_traces"] += 1
+        B = batch
+        k_rand, k_bias, k_new, k_chain = jax.random.split(key, 4)
+        other = 1 - slot_which
+        k_u, k_pick, k_local = jax.random.split(k_rand, 3)
+        q_rand = jax.random.uniform(k_u, (B, spec.nq), minval=box_lo, maxval=box_hi)
+        u = jax.random.uniform(k_bias, (B,))
+        pick = jax.random.uniform(k_pick, (B,))
+        own_node = tq[slot_which, jnp.minimum((pick * tn[slot_which]).astype(jnp.int32), tn[slot_which] - 1)]
+        other_node = tq[other, jnp.minimum((pick * tn[other]).astype(jnp.int32), tn[other] - 1)]
+        local = own_node + p["local_sigma"] * jax.random.normal(k_local, (B, spec.nq))
+        c1 = p["goal_bias"]
+        c2 = c1 + p["other_tree_bias"]
+        c3 = c2 + p["local_bias"]
+        q_rand = jnp.where((u < c3)[:, None], jnp.clip(local, box_lo, box_hi), q_rand)
+        q_rand = jnp.where((u < c2)[:, None], other_node, q_rand)
+        q_rand = jnp.where((u < c1)[:, None], roots[other], q_rand)
+        q_rand = jnp.where(slot_forced[:, None], slot_q, q_rand)
+        # 1. the random configuration's data point (direction only; no fit needed)
+        nb = knn(memory, q_rand, 1, p["sample_radius"])
+        has = nb.mask[:, 0]
+        r = jnp.maximum(nb.idx[:, 0], 0)
+        q_dir = jnp.where((has & ~slot_forced)[:, None], memory.q[r], q_rand)
+        s_dir = jnp.where(has[:, None], memory.y[r, :ns], jnp.nan)
+        # 2. nearest node of the slot's tree, steer
+        near = jnp.where(slot_which == 0, nearest(tq[0], ty[0], tn[0], q_dir, s_dir, p),
+                         nearest(tq[1], ty[1], tn[1], q_dir, s_dir, p))
+        qa, ya, Ja = tq[slot_which, near], ty[slot_which, near], tJ[slot_which, near]
+        d = q_dir - qa
+        dist = jnp.linalg.norm(d, axis=1)
+        q_new = qa + d * jnp.minimum(1.0, p["step"] / jnp.maximum(dist, 1e-9))[:, None]
+        # 3. the connect chain of the other tree towards the extension end (fits for both in one batch)
+        bnear = jnp.where(other == 0, nearest(tq[0], ty[0], tn[0], q_new, s_dir, p),
+                          nearest(tq[1], ty[1], tn[1], q_new, s_dir, p))
+        qb, yb, Jb = tq[other, bnear], ty[other, bnear], tJ[other, bnear]
+        D = q_new - qb
+        Dn = jnp.linalg.norm(D, axis=1)
+        i = jnp.arange(1, C + 1, dtype=qb.dtype)
+        reached = i[None] * p["step"] >= Dn[:, None]  # (B, C): this step ends at the extension end
+        frac = jnp.minimum(1.0, i[None] * p["step"] / jnp.maximum(Dn, 1e-9)[:, None])
+        qc = qb[:, None] + frac[..., None] * D[:, None]
+        dp = datapoint(k_new, memory, jnp.concatenate([q_new, qc.reshape(B * C, spec.nq)]), p)
+        new = {n: v[:B] for n, v in dp.items()}
+        ch = {n: v[B:].reshape((B, C) + v.shape[1:]) for n, v in dp.items()}
+        for n in ch:  # a step that reaches the extension end is that very data point
+            ch[n] = jnp.where(reached.reshape((B, C) + (1,) * (ch[n].ndim - 2)), new[n][:, None], ch[n])
+        prev_q = jnp.concatenate([qb[:, None], ch["q"][:, :-1]], axis=1)
+        prev_y = jnp.concatenate([yb[:, None], ch["y"][:, :-1]], axis=1)
+        prev_J = jnp.concatenate([Jb[:, None], ch["J"][:, :-1]], axis=1)
+        flat = lambda a: a.reshape((B * C,) + a.shape[2:])  # noqa: E731
+        cat = lambda a, b: jnp.concatenate([a, flat(b)])  # noqa: E731
+        ev = edges(cat(qa, prev_q), cat(ya, prev_y), cat(Ja, prev_J), cat(new["q"], ch["q"]), cat(new["y"], ch["y"]),
+                   cat(new["J"], ch["J"]), p)
+        ext = jax.tree.map(lambda a: a[:B], ev)
+        ce = jax.tree.map(lambda a: a[B:].reshape((B, C) + a.shape[1:]), ev)
+        return dict(
+            q_rand=q_rand, near=near, q_new=q_new, new=new, ext_valid=ext.valid, ext_reasons=ext.first_reasons,
+            bnear=bnear, chain=ch, chain_q=qc, reached=reached, chain_valid=ce.valid, chain_reasons=ce.first_reasons,
+        )
+
+    return run
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(spec: Spec, st: PlannerSettings, args) -> tuple[callable, float]:
+    """The AOT-compiled round kernel for (spec, static settings, shapes) and its compile time (0 when cached)."""
+    shapes = tuple((a.shape, a.dtype) for a in jax.tree.leaves(args))
+    key = (spec, _statics(st), shapes)
+    if key in _COMPILED:
+        return _COMPILED[key], 0.0
+    t = time.perf_counter()
+    fn = jax.jit(_round_kernel(spec, *_statics(st))).lower(*args).compile()
+    _COMPILED[key] = fn
+    return fn, time.perf_counter() - t
+
+
+class _Budget:
+    """Termination condition: any of rounds, samples, time (OMPL ``any_of``)."""
+
+    def __init__(self, st: PlannerSettings):
+        self.st, self.t0 = st, time.perf_counter()
+
+    def exhausted(self, rounds: int, samples: int, excluded_s: float) -> str | None:
+        st = self.st
+        if rounds >= st.max_rounds:
+            return f"round budget exhausted ({st.max_rounds} rounds)"
+        if st.max_samples is not None and samples >= st.max_samples:
+            return f"sample budget exhausted ({st.max_samples} samples)"
+        if st.max_time_s is not None and time.perf_counter() - self.t0 - excluded_s >= st.max_time_s:
+            return f"time budget exhausted ({st.max_time_s} s)"
+        return None
+
+
+def _validate_inputs(spec, start_y, goal_s, memory, start_q, goal_q):
+    if not isinstance(spec, Spec):
+        raise ValueError(f"spec must be a vmrrt Spec, got {type(spec).__name__}")
+    if not isinstance(memory, Memory):
+        raise ValueError(f"memory must be a vmrrt Memory, got {type(memory).__name__}")
+    arrs = {}
+    for name, x, shape in (("start_y", start_y, (spec.ny,)), ("goal_s", goal_s, (spec.ns,)),
+                           ("start_q", start_q, (spec.nq,)), ("goal_q", goal_q, (spec.nq,))):
+        a = np.asarray(x, np.float32)
+        if a.shape != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+        arrs[name] = a
+    for name in ("start_q", "goal_q"):
+        if not np.all(np.isfinite(arrs[name])):
+            raise ValueError(f"{name} contains NaN or inf joint angles: {arrs[name].tolist()}")
+    if not np.all(np.isfinite(arrs["start_y"][: spec.ns])):
+        raise ValueError("start_y has NaN target readings (the target is not seen at the start): "
+                         f"{arrs['start_y'][: spec.ns].tolist()}")
+    if not np.all(np.isfinite(arrs["goal_s"])):
+        raise ValueError(f"goal_s has NaN readings (the goal image must show every target point): {arrs['goal_s'].tolist()}")
+    if memory.nq != spec.nq or memory.ny != spec.ny:
+        raise ValueError(f"memory holds nq={memory.nq}, ny={memory.ny} but the spec has nq={spec.nq}, ny={spec.ny}")
+    return arrs["start_y"], arrs["goal_s"], arrs["start_q"], arrs["goal_q"]
+
+
+def _invalid_message(which: str, pv, i: int, q) -> str:
+    return (f"{which} is invalid ({Reason.describe(int(pv.reasons[i]))}): joint margin {float(pv.joint_margin[i]):.3f} rad, "
+            f"FOV margin {float(pv.fov_margin[i]):.1f} px, occlusion margin {float(pv.occlusion_margin[i]):.1f} px, "
+            f"sigma_min {float(pv.singular_margin[i]):.2f} at q={np.round(np.asarray(q), 4).tolist()}")
+
+
+def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goal_q, settings: PlannerSettings,
+          key: jax.Array, measurements: int = 0, exploratory_motions: int = 0) -> dict:
+    """Grows the two trees until they connect or a budget ends; returns the raw result (see ``plan_with``)."""
+    st = settings
+    t_start = time.perf_counter()
+    start_y, goal_s, start_q, goal_q = _validate_inputs(spec, start_y, goal_s, memory, start_q, goal_q)
+    count = int(memory.count)
+    cap = st.memory_capacity
+    if count > cap:
+        raise ValueError(f"memory holds {count} samples, more than settings.memory_capacity={cap}")
+    if count < st.k:
+        raise ValueError(f"memory holds {count} samples; the planner needs at least k={st.k} (prefill it by exploration)")
+    mq = np.zeros((cap, spec.nq), np.float32)
+    my = np.full((cap, spec.ny), np.nan, np.float32)
+    mv = np.zeros(cap, bool)
+    mq[:count], my[:count], mv[:count] = np.asarray(memory.q[:count]), np.asarray(memory.y[:count]), np.asarray(memory.valid[:count])
+    lo, hi = spec.limits
+
+    def device_memory():
+        return Memory(q=jnp.asarray(mq), y=jnp.asarray(my), valid=jnp.asarray(mv), count=jnp.int32(count),
+                      capacity=cap, nq=spec.nq, ny=spec.ny)
+
+    dmem = device_memory()
+    key, k_init = jax.random.split(key)
+    # roots: start (taught reading) and goal (taught target, obstacle predicted by the robust fit)
+    ends_q = np.stack([start_q, goal_q])
+    goal_y0 = np.concatenate([goal_s, np.full(spec.no, np.nan, np.float32)])
+    est = estimate_jacobians(dmem, ends_q, np.stack([start_y, goal_y0]), k=st.k, estimator=st.estimator,
+                             radius=st.fit_radius, key=k_init, n_subsets=st.n_subsets, n_iter=st.n_iter)
+    J_ends = np.asarray(est.J)
+    y_pred = np.asarray(est.y_pred)
+    goal_y = np.concatenate([goal_s, y_pred[1, spec.ns:]]).astype(np.float32)
+    ends_y = np.stack([start_y, goal_y])
+    pv = check_points(spec, ends_q, ends_y, J=J_ends, margin_px=st.margin_px, margin_rad=st.margin_rad,
+                      min_singular=st.min_singular)
+    for i, name in enumerate(("start", "goal")):
+        if not bool(pv.valid[i]):
+            raise ValueError(_invalid_message(name, pv, i, ends_q[i]))
+
+    trees = [Tree(st.tree_capacity, spec.nq, spec.ny, spec.ns) for _ in range(2)]
+    trees[0].add(START_ROW, start_q, start_y, J_ends[0], True, -1)
+    trees[1].add(GOAL_ROW, goal_q, goal_y, J_ends[1], True, -1)
+    checked = set()  # (row_a, row_b) of every edge that passed its check
+    label = np.zeros(cap, np.int8)  # memory row: 0 unknown, 1 inlier, 2 outlier
+    stats = collections.Counter(measurements=measurements, exploratory_motions=exploratory_motions)
+    reasons = collections.Counter()
+    budget = _Budget(st)
+    params = _params(st)
+    roots = jnp.asarray(ends_q)
+    B, E = st.batch, st.explore_per_round
+    pending: list[tuple[int, np.ndarray]] = []
+    compile_s, device_s, explore_s = 0.0, 0.0, 0.0
+    rounds = samples = 0
+    solution, failure = None, None
+    while solution is None:
+        failure = budget.exhausted(rounds, samples, compile_s)
+        if failure is not None:
+            break
+        key, k_round, k_explore = jax.random.split(key, 3)
+        slot_q = np.zeros((B, spec.nq), np.float32)
+        slot_forced = np.zeros(B, bool)
+        slot_which = ((np.arange(B) + rounds) % 2).astype(np.int32)
+        for j, (w, q) in enumerate(pending[:B]):
+            slot_q[j], slot_forced[j], slot_which[j] = q, True, w
+        pending = []
+        good = mv[:count] & np.all(np.isfinite(my[:count, : spec.ns]), axis=1)
+        if good.any():
+            box_lo = np.maximum(mq[:count][good].min(0) - st.sample_margin, lo)
+            box_hi = np.minimum(mq[:count][good].max(0) + st.sample_margin, hi)
+        else:
+            box_lo, box_hi = lo, hi
+        tq = np.stack([t.q for t in trees])
+        ty = np.stack([t.y for t in trees])
+        tJ = np.stack([t.J for t in trees])
+        tn = np.array([t.n for t in trees], np.int32)
+        args = (dmem, tq, ty, tJ, tn, k_round, box_lo.astype(np.float32), box_hi.astype(np.float32), roots,
+                slot_q, slot_forced, slot_which, params)
+        fn, c = _compiled(spec, st, args)
+        compile_s += c
+        t = time.perf_counter()
+        out = jax.device_get(fn(*args))
+        device_s += time.perf_counter() - t
+        rounds += 1
+        samples += int(B - slot_forced.sum())
+        requests: list[tuple[int, np.ndarray, bool]] = []
+        new, ch = out["new"], out["chain"]
+        for i in range(B):
+            w, o = int(slot_which[i]), 1 - int(slot_which[i])
+            X, Y = trees[w], trees[o]
+            status = int(new["status"][i])
+            _count_label(label, stats, new, i, None)
+            if status == NODATA:
+                _request(requests, w, out["q_new"][i], new["pred_known"][i], out["ext_valid"][i])
+                reasons["NODATA"] += 1
+                continue
+            if status == DROPPED:
+                reasons["OUTLIER"] += 1
+                continue
+            if not out["ext_valid"][i]:
+                reasons[Reason.describe(int(out["ext_reasons"][i]))] += 1
+                continue
+            near = int(out["near"][i])
+            row = int(new["row"][i])
+            try:
+                n_new = X.add(row, new["q"][i], new["y"][i], new["J"][i], True, near)
+            except TreeFull:
+                failure = f"tree capacity {st.tree_capacity} reached"
+                break
+            checked.add((int(X.row[near]), row))
+            prev = int(out["bnear"][i])
+            for c_ in range(st.connect_steps):
+                cstat = int(ch["status"][i, c_])
+                _count_label(label, stats, ch, i, c_)
+                if cstat == NODATA:
+                    _request(requests, o, out["chain_q"][i, c_], ch["pred_known"][i, c_], out["chain_valid"][i, c_])
+                    break
+                if cstat == DROPPED or not out["chain_valid"][i, c_]:
+                    break
+                crow = int(ch["row"][i, c_])
+                try:
+                    nxt = Y.add(crow, ch["q"][i, c_], ch["y"][i, c_], ch["J"][i, c_], True, prev)
+                except TreeFull:
+                    failure = f"tree capacity {st.tree_capacity} reached"
+                    break
+                checked.add((int(Y.row[prev]), crow))
+                prev = nxt
+                if out["reached"][i, c_]:
+                    solution = (w, n_new, prev)
+                    break
+            if solution is not None or failure is not None:
+                break
+        if failure is not None:
+            break
+        if solution is None and requests:
+            t = time.perf_counter()
+            chosen = _choose_requests(requests, E, st.match_radius)
+            room = min(st.max_measurements - stats["measurements"], cap - count) // (2 * spec.nq + 1)
+            chosen = chosen[: max(room, 0)]
+            if chosen:
+                centres = np.zeros((E, spec.nq), np.float32)
+                centres[: len(chosen)] = [q for _, q in chosen]
+                centres[len(chosen):] = centres[0]
+                ex = explore(k_explore, observer, jnp.asarray(centres), st.explore_delta, (lo, hi))
+                n = len(chosen) * (2 * spec.nq + 1)
+                eq, ey = np.asarray(ex.q)[:n], np.asarray(ex.y)[:n]
+                if ey.shape[1] != spec.ny:
+                    raise ValueError(f"observer returned readings of width {ey.shape[1]}, the spec says ny={spec.ny}")
+                mq[count:count + n], my[count:count + n], mv[count:count + n] = eq, ey, np.all(np.isfinite(eq), 1)
+                count += n
+                stats["measurements"] += n
+                stats["exploratory_motions"] += n
+                dmem = device_memory()
+                pending = [(w, np.asarray(q, np.float32)) for w, q in chosen]
+            explore_s += time.perf_counter() - t
+    total_s = time.perf_counter() - t_start
+    path_nodes = None
+    if solution is not None:
+        w, n_x, n_y = solution
+        px = [(w, j) for j in trees[w].path(n_x)]
+        py = [(1 - w, j) for j in trees[1 - w].path(n_y)][::-1][1:]  # skip the shared data point
+        path_nodes = px + py if w == 0 else (px + py)[::-1]
+    elif failure is None:
+        failure = "no solution"
+    return dict(
+        trees=trees, path_nodes=path_nodes, checked=checked, failure=failure, reasons=reasons, stats=stats,
+        rounds=rounds, samples=samples, compile_s=compile_s, device_s=device_s, explore_s=explore_s, total_s=total_s,
+        memory=(mq[:count].copy(), my[:count].copy()), label=label[:count].copy(),
+    )
+
+
+def _count_label(label, stats, d, i, c):
+    """Records the label of a matched memory row (1 inlier, 2 outlier) and counts replaced / dropped."""
+    get = (lambda n: d[n][i]) if c is None else (lambda n: d[n][i, c])
+    status = int(get("status"))
+    if status == NODATA:
+        return
+    orig = int(get("orig"))
+    if status in (REPLACED, DROPPED):
+        stats["outliers_replaced" if status == REPLACED else "outliers_dropped"] += 1
+        if orig >= 0:
+            label[orig] = 2
+    elif bool(get("labelled")) and orig >= 0 and label[orig] == 0:
+        label[orig] = 1
+
+
+def _request(requests, tree, q, pred_known, pred_valid, blind=False):
+    """Queues exploration at q: predicted free (priority), or no prediction possible (blind)."""
+    if bool(pred_known):
+        if bool(pred_valid):
+            requests.append((tree, np.asarray(q, np.float32), True))
+    elif blind:
+        requests.append((tree, np.asarray(q, np.float32), False))
+
+
+def _choose_requests(requests, E, radius):
+    """Up to E exploration centres: predicted-free first, none within ``radius`` of another."""
+    ordered = [r for r in requests if r[2]] + [r for r in requests if not r[2]]
+    chosen: list[tuple[int, np.ndarray]] = []
+    for w, q, _ in ordered:
+        if len(chosen) >= E:
+            break
+        if all(np.linalg.norm(q - c) > radius for _, c in chosen):
+            chosen.append((w, np.asarray(q, np.float32)))
+    return chosen
+
+
+__all__ = ["solve", "OK", "REPLACED", "DROPPED", "NODATA"]

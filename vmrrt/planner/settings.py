@@ -1,0 +1,147 @@
+"""Planner settings: one frozen dataclass with documented defaults (VAMP ``rrtc_settings.hh`` style).
+
+Fields marked *static* shape the compiled round kernel (changing them compiles a new one);
+every other number is passed to the kernel as a traced value, so sweeping it never recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from vmrrt.jacobian import ESTIMATORS
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerSettings:
+    """Settings of the robust visual-motor BiRRT.
+
+    Sampling and growth:
+      batch:            random samples per round, one device call for all (static)
+      step:             largest joint-space length of one extension, rad
+      connect_steps:    extensions of the other tree towards each new node per round (static)
+      goal_bias:        probability that a sample is the other tree's root
+      other_tree_bias:  probability that a sample is a random node of the other tree (connects)
+      local_bias:       probability that a sample is a random node of its own tree plus a Gaussian
+                        step of std ``local_sigma`` (rad): the free space of an eye-in-hand camera
+                        that must keep its target in view is a thin sheet of joint space, so most
+                        uniform samples lead out of it; the rest are uniform in the sampling box
+      sample_margin:    samples are drawn in the box of the memory's target-seeing samples,
+                        widened by this much, within the joint limits, rad
+      sample_radius:    a random configuration is matched to the nearest memory sample
+                        within this joint-space distance, rad
+      match_radius:     an extension's end is the nearest memory sample within this distance;
+                        where none is, exploratory motions make one, rad
+      image_weight:     weight of image distance against joint distance in the nearest-node
+                        metric ``|dq|^2 + (w |ds|)^2``, rad/px
+
+    Robust Jacobians (``vmrrt.estimate``):
+      k:                neighbours per estimate (static)
+      estimator:        "tukey", "huber" or "ls" (static)
+      fit_radius:       largest neighbour distance, rad
+      replace_radius:   an outlier sample is replaced by its nearest inlier neighbour within
+                        this distance of the query, else dropped, rad
+      outlier_threshold: standardised residual above which a reading is an outlier
+      outlier_min_px:   ... and never below this pixel distance from the fit (the local linear
+                        model's own curvature error, which a MAD scale of near-noise-free data misses)
+      max_cond:         neighbourhood condition number above which a fit is degenerate
+      n_subsets, n_iter: robust start subsets and IRLS iterations (static)
+
+    Validity (``vmrrt.validity``):
+      margin_px:        pixel safety margin, field of view and occlusion
+      margin_rad:       joint-limit safety margin, rad
+      min_singular:     smallest singular value of the target Jacobian, px/rad
+      L:                points per edge check, both ends included (static)
+
+    Exploration and memory:
+      explore_per_round: exploration centres measured per round at most (static: observer batch)
+      explore_delta:    orthogonal exploratory motion, rad
+      prefill_centres:  exploration centres of the prefill (``vmrrt.planner.problem``) (static)
+      prefill_spread:   standard deviation of prefill centres about the start-goal segment, rad
+      teach_readings:   readings whose median teaches start and goal
+      memory_capacity:  rows of the planner's memory (static)
+      tree_capacity:    nodes per tree (static)
+
+    Termination (any of):
+      max_rounds:       rounds
+      max_samples:      random samples drawn (None: no limit)
+      max_time_s:       wall-clock seconds after compilation (None: no limit; not reproducible)
+      max_measurements: readings the planner may take through the observer, exploration and
+                        teaching included
+
+    Post-processing:
+      shortcut:         shortcut the path over checked edges (one batched call)
+      shortcut_max:     longest shortcut edge, rad (linear predictions hold over short edges)
+      smooth:           optax smoothing of the waypoints (length + margin barrier)
+      smooth_steps:     optimiser steps
+    """
+
+    batch: int = 16
+    step: float = 0.12
+    connect_steps: int = 2
+    goal_bias: float = 0.1
+    other_tree_bias: float = 0.3
+    local_bias: float = 0.4
+    local_sigma: float = 0.15
+    sample_margin: float = 0.15
+    sample_radius: float = 0.3
+    match_radius: float = 0.06
+    image_weight: float = 1.0e-3
+
+    k: int = 16
+    estimator: str = "tukey"
+    fit_radius: float = 0.15
+    replace_radius: float = 0.1
+    outlier_threshold: float = 5.0
+    outlier_min_px: float = 8.0
+    max_cond: float = 1.0e3
+    n_subsets: int = 16
+    n_iter: int = 8
+
+    margin_px: float = 10.0
+    margin_rad: float = 0.05
+    min_singular: float = 1.0
+    L: int = 16
+
+    explore_per_round: int = 8
+    explore_delta: float = 0.02
+    prefill_centres: int = 48
+    prefill_spread: float = 0.2
+    teach_readings: int = 5
+    memory_capacity: int = 8192
+    tree_capacity: int = 2048
+
+    max_rounds: int = 200
+    max_samples: int | None = None
+    max_time_s: float | None = None
+    max_measurements: int = 20000
+
+    shortcut: bool = True
+    shortcut_max: float = 0.3
+    smooth: bool = False
+    smooth_steps: int = 50
+
+    def __post_init__(self):
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"unknown estimator {self.estimator!r}; expected one of {ESTIMATORS}")
+        for name in ("batch", "connect_steps", "n_subsets", "explore_per_round", "prefill_centres",
+                     "teach_readings", "memory_capacity", "tree_capacity", "max_rounds"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"settings.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("step", "sample_radius", "match_radius", "fit_radius", "replace_radius", "explore_delta",
+                     "outlier_threshold", "max_cond", "shortcut_max"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"settings.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.goal_bias <= 1.0:
+            raise ValueError(f"settings.goal_bias must be in [0, 1], got {self.goal_bias}")
+        if self.L < 2:
+            raise ValueError(f"settings.L must be >= 2 (points per edge), got {self.L}")
+        if self.margin_px < 0 or self.margin_rad < 0 or self.min_singular < 0:
+            raise ValueError("settings.margin_px, margin_rad and min_singular must be >= 0")
+        if self.k < 2:
+            raise ValueError(f"settings.k must be >= nq + 1, got {self.k}")
+
+    def replace(self, **kw) -> "PlannerSettings":
+        return dataclasses.replace(self, **kw)
+
+
+__all__ = ["PlannerSettings"]
