@@ -201,8 +201,7 @@ def check_point(spec: Spec, q, y, J, th: Thresholds) -> PointValidity:
       PointValidity with scalar fields.
     """
     lo, hi = (jnp.asarray(v, q.dtype) for v in spec.limits)
-    pts = y.reshape(spec.npts, 2)
-    s, o = pts[: spec.ntarget], pts[spec.ntarget :]
+    s, o = jnp.split(y.reshape(spec.npts, 2), [spec.ntarget])
     missing = ~jnp.all(delivered(s))
     jm = joint_margin(q, lo, hi)
     fov = fov_margin(s, spec.image_size)
@@ -233,7 +232,8 @@ def edge_points(q_a, y_a, J_a, q_b, y_b, J_b, L: int):
     ``t_k = k / (L - 1)``; ``q_t = q_a + t (q_b - q_a)``; ``y_t = y_a + J_a (q_t - q_a)``,
     blended as ``(1 - t) y_t + t (y_b + J_b (q_t - q_b))`` when ``y_b`` is given
     (``J_b`` defaults to ``J_a``). The Jacobian is ``(1 - t) J_a + t J_b`` if ``J_b``
-    is given, else ``J_a``. Shapes: q (nq,), y (ny,), J (ny, nq).
+    is given, else ``J_a``. A NaN in a row of J makes that coordinate undelivered along
+    the whole edge. Shapes: q (nq,), y (ny,), J (ny, nq).
 
     Returns:
       t (L,), q_t (L, nq), y_t (L, ny), J_t (L, ny, nq).
