@@ -115,6 +115,9 @@ def test_occlusion_needs_three_obstacle_points():
     assert int(r.reasons[0]) == Reason.OCCLUSION and float(r.occlusion_margin[0]) == UNDECIDED_PX
     assert int(r.n_obstacle[0]) == 2
     assert bool(check_points(SPEC, q, y, min_obstacle=2).valid[0])  # the threshold is settable
+    q0, y0 = _single(_SQUARE, np.full_like(o, np.nan))
+    r0 = check_points(SPEC, q0, y0, min_obstacle=0)  # nothing of the obstacle seen, and allowed: free
+    assert bool(r0.valid[0]) and float(r0.occlusion_margin[0]) == UNBOUNDED
     o[2] = _FAR_BOX[2]  # three corners: decided, far away, free
     assert bool(check_points(SPEC, *_single(_SQUARE, o)).valid[0])
 

@@ -160,15 +160,15 @@ def occlusion_margin(s: jax.Array, o: jax.Array, min_obstacle=3) -> tuple[jax.Ar
 
     Returns:
       margin, px: ``UNDECIDED_PX`` when no target point or fewer than
-      ``min_obstacle`` obstacle points are delivered; ``UNBOUNDED`` when nob == 0 ()
+      ``min_obstacle`` obstacle points are delivered; ``UNBOUNDED`` when none can be ()
       delivered obstacle points, int32                              ()
     """
     if o.shape[0] == 0:
         return jnp.asarray(UNBOUNDED, s.dtype), jnp.int32(0)
     n_ob = jnp.sum(delivered(o)).astype(jnp.int32)
     sd = signed_distance(s, o)
-    ok = (n_ob >= min_obstacle) & (n_ob > 0) & jnp.any(delivered(s))
-    return jnp.where(ok, sd, UNDECIDED_PX), n_ob
+    sd = jnp.where(n_ob > 0, sd, UNBOUNDED)  # min_obstacle = 0 and nothing seen: nothing hides the target
+    return jnp.where((n_ob >= min_obstacle) & jnp.any(delivered(s)), sd, UNDECIDED_PX), n_ob
 
 
 def singular_margin(J: jax.Array) -> jax.Array:
