@@ -202,9 +202,10 @@ def fit(
     X = jnp.concatenate([jnp.ones((K, 1), dtype), dq / s], axis=1)  # (K, m)
     w_valid = pvalid.T.astype(dtype)  # (npts, K)
 
+    ypt = jnp.swapaxes(yp, 0, 1)  # (npts, K, 2)
+
     def residuals(theta):  # theta (npts, m, 2) -> pixel distances (npts, K)
-        pred = jnp.einsum("ki,pic->pkc", X, theta)
-        return jnp.linalg.norm(pred - jnp.swapaxes(yp, 0, 1), axis=-1)
+        return _residuals(X, ypt, [theta[..., i, None, :] for i in range(m)])
 
     def mad_scale(r, mask):
         n = mask.sum(-1)
@@ -218,15 +219,23 @@ def fit(
         weight_fn = _huber if estimator == "huber" else _tukey
         mask = pvalid.T
 
-        def step(i, carry):
-            theta, scale = carry
+        def rescaled(_, carry):  # IRLS step with a fresh MAD scale
+            theta, _ = carry
             r = residuals(theta)
-            scale = jnp.where(i < n_rescale, mad_scale(r, mask), scale)
+            scale = mad_scale(r, mask)
+            return reweighted(theta, r, scale), scale
+
+        def fixed(_, carry):  # IRLS step keeping the scale
+            theta, scale = carry
+            return reweighted(theta, residuals(theta), scale), scale
+
+        def reweighted(theta, r, scale):
             w = weight_fn(r / scale[:, None]) * w_valid
             enough = jnp.sum(w > 1e-6, axis=-1) >= m
-            return jnp.where(enough[:, None, None], _wls(X, yp, w), theta), scale
+            return jnp.where(enough[:, None, None], _wls(X, yp, w), theta)
 
-        theta, _ = jax.lax.fori_loop(0, n_iter, step, (theta, jnp.ones(npts, dtype)))
+        carry = jax.lax.fori_loop(0, min(n_rescale, n_iter), rescaled, (theta, jnp.ones(npts, dtype)))
+        theta, _ = jax.lax.fori_loop(0, max(n_iter - n_rescale, 0), fixed, carry)
 
     r = residuals(theta)
     scale = mad_scale(r, pvalid.T)
@@ -287,20 +296,33 @@ def _masked_median(x: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.where(n > 0, 0.5 * (lo + hi), jnp.inf)
 
 
-def _spd_solve(G: jax.Array, b: jax.Array) -> jax.Array:
-    """Solves ``G x = b`` for small SPD ``G`` (..., m, m), ``b`` (..., m, r) by unrolled Cholesky."""
-    m = G.shape[-1]
+def _residuals(X: jax.Array, ypt: jax.Array, theta: list) -> jax.Array:
+    """Pixel distances ``‖y − [1, dq] θ‖``: X (K, m), ypt (npts, K, 2), θ m × (..., npts, 1, 2) -> (..., npts, K).
+
+    Written as sums over the m columns (not ``einsum``): XLA's CPU backend turns the tiny
+    batched contractions into slow loops of small matrix products, while these fuse.
+    """
+    d = sum(X[:, i, None] * theta[i] for i in range(X.shape[1])) - ypt
+    return jnp.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+
+
+def _spd_solve(G: list, b: list) -> jax.Array:
+    """Solves ``G θ = b`` for small SPD ``G`` by unrolled Cholesky, over a batch of systems.
+
+    ``G[i][j]`` (i >= j used) and ``b[i]`` (..., r) are lists of batch arrays (contiguous,
+    so every step is one fused elementwise op); returns θ (..., m, r).
+    """
+    m = len(b)
     L = [[None] * m for _ in range(m)]
     for j in range(m):
-        d = G[..., j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros_like(G[..., 0, 0]))
+        d = G[j][j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros_like(G[j][j]))
         d = jnp.sqrt(jnp.maximum(d, 1e-30))
         L[j][j] = d
         for i in range(j + 1, m):
-            off = G[..., i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(d))
-            L[i][j] = off / d
+            L[i][j] = (G[i][j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(d))) / d
     z = []
     for i in range(m):
-        acc = b[..., i, :] - sum((L[i][k][..., None] * z[k] for k in range(i)), jnp.zeros_like(b[..., 0, :]))
+        acc = b[i] - sum((L[i][k][..., None] * z[k] for k in range(i)), jnp.zeros_like(b[i]))
         z.append(acc / L[i][i][..., None])
     x = [None] * m
     for i in reversed(range(m)):
@@ -309,16 +331,20 @@ def _spd_solve(G: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.stack(x, axis=-2)
 
 
-def _ridge(G: jax.Array) -> jax.Array:
-    m = G.shape[-1]
-    lam = 1e-6 * jnp.trace(G, axis1=-2, axis2=-1) / m + 1e-9
-    return G + lam[..., None, None] * jnp.eye(m, dtype=G.dtype)
+def _ridge(G: list) -> list:
+    """Adds ``1e-6 · tr(G)/m + 1e-9`` to the diagonal: finite solutions for rank-deficient designs."""
+    m = len(G)
+    lam = 1e-6 * sum(G[i][i] for i in range(m)) / m + 1e-9
+    return [[G[i][j] + lam if i == j else G[i][j] for j in range(m)] for i in range(m)]
 
 
 def _wls(X: jax.Array, yp: jax.Array, w: jax.Array) -> jax.Array:
     """Per-point weighted LS: X (K, m), yp (K, npts, 2), w (npts, K) -> theta (npts, m, 2)."""
-    G = jnp.einsum("pk,ki,kj->pij", w, X, X)
-    b = jnp.einsum("pk,ki,kpc->pic", w, X, yp)
+    m = X.shape[1]
+    cols = [X[:, i] for i in range(m)]
+    G = [[jnp.sum(w * (cols[i] * cols[j]), axis=-1) if j <= i else None for j in range(m)] for i in range(m)]
+    wy = w[..., None] * jnp.swapaxes(yp, 0, 1)  # (npts, K, 2)
+    b = [jnp.sum(cols[i][:, None] * wy, axis=-2) for i in range(m)]
     return _spd_solve(_ridge(G), b)
 
 
@@ -355,13 +381,15 @@ def _lmeds_start(key, X, yp, pvalid, n_subsets):
     """Best of ``n_subsets`` exact fits to random minimal subsets, per point, by median residual."""
     K, m = X.shape
     npts = yp.shape[1]
-    idx = subset_indices(key, pvalid, n_subsets, m)
-    Xs = X[idx]  # (S, npts, m, m)
-    Ys = yp[idx, jnp.arange(npts)[None, :, None]]  # (S, npts, m, 2)
-    G = jnp.einsum("spki,spkj->spij", Xs, Xs)
-    theta = _spd_solve(_ridge(G), jnp.einsum("spki,spkc->spic", Xs, Ys))  # (S, npts, m, 2)
-    pred = jnp.einsum("ki,spic->spkc", X, theta)
-    r = jnp.linalg.norm(pred - jnp.swapaxes(yp, 0, 1)[None], axis=-1)  # (S, npts, K)
+    idx = subset_indices(key, pvalid, n_subsets, m)  # (S, npts, m)
+    pts = jnp.arange(npts)[None, :]
+    rows = [idx[..., k] for k in range(m)]  # m x (S, npts)
+    Xs = [[X[rows[k], i] for i in range(m)] for k in range(m)]  # [member][column] (S, npts)
+    Ys = [yp[rows[k], pts] for k in range(m)]  # (S, npts, 2)
+    G = [[sum(Xs[k][i] * Xs[k][j] for k in range(m)) if j <= i else None for j in range(m)] for i in range(m)]
+    b = [sum(Xs[k][i][..., None] * Ys[k] for k in range(m)) for i in range(m)]
+    theta = _spd_solve(_ridge(G), b)  # (S, npts, m, 2)
+    r = _residuals(X, jnp.swapaxes(yp, 0, 1), [theta[..., i, None, :] for i in range(m)])  # (S, npts, K)
     score = _masked_median(r, jnp.broadcast_to(pvalid.T, r.shape))
     best = jnp.argmin(jnp.where(jnp.isfinite(score), score, jnp.inf), axis=0)  # (npts,)
     return jnp.take_along_axis(theta, best[None, :, None, None], axis=0)[0]
