@@ -27,7 +27,7 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from vmrrt.scene import load_scene  # noqa: E402
 from vmrrt.types import Reason  # noqa: E402
-from vmrrt.validity import check_points  # noqa: E402
+from vmrrt.validity import UNDECIDED_PX, check_points  # noqa: E402
 from vmrrt.world import World  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -38,18 +38,19 @@ CLASSES = (
     ("field of view", "#7fb3d5"),
     ("occlusion", "#e67e22"),
     ("missing reading", "#c0392b"),
-    ("occlusion undecidable (< 3 obstacle points)", "#f5cba7"),
+    ("occlusion undecidable (too few obstacle points)", "#f5cba7"),
     ("singular", "#8e44ad"),
 )
 PRIORITY = ("joint limit", "field of view", "occlusion", "missing reading",
-            "occlusion undecidable (< 3 obstacle points)", "singular")
+            "occlusion undecidable (too few obstacle points)", "singular")
 
 
 def classify(reasons: np.ndarray, undecidable: np.ndarray | None = None) -> np.ndarray:
     """Index into CLASSES for each reason bit set (0 = free).
 
-    ``undecidable`` (bool per point) splits OCCLUSION into the decided test (hull margin) and
-    the rule for fewer than ``min_obstacle`` delivered obstacle points.
+    ``undecidable`` (bool per point, the occlusion margin is ``UNDECIDED_PX``) splits OCCLUSION
+    into the decided hull test and the undecidable cases (too few obstacle points; no target
+    point, which then shows as a missing reading, ahead in PRIORITY).
     """
     undecidable = np.zeros(reasons.shape, bool) if undecidable is None else undecidable
     occ = (reasons & Reason.OCCLUSION) != 0
@@ -58,7 +59,7 @@ def classify(reasons: np.ndarray, undecidable: np.ndarray | None = None) -> np.n
         "field of view": (reasons & Reason.FOV) != 0,
         "occlusion": occ & ~undecidable,
         "missing reading": (reasons & Reason.MISSING) != 0,
-        "occlusion undecidable (< 3 obstacle points)": occ & undecidable,
+        "occlusion undecidable (too few obstacle points)": occ & undecidable,
         "singular": (reasons & Reason.SINGULAR) != 0,
     }
     names = [n for n, _ in CLASSES]
@@ -145,7 +146,7 @@ def main(argv=None):
     cmap = ListedColormap([c for _, c in CLASSES])
     fig, axes = plt.subplots(1, 2, figsize=(14, 5.4), sharey=True, constrained_layout=True)
     titles = (f"planner: image-space validity ({a.margin_px:g} px, {a.margin_rad:g} rad, >= {a.min_obstacle} obstacle pts)", "ground truth (3D ray casting)")
-    classes = (classify(planner, np.asarray(res.n_obstacle) < a.min_obstacle), classify(truth))
+    classes = (classify(planner, np.asarray(res.occlusion_margin) == UNDECIDED_PX), classify(truth))
     for ax, cls, title in zip(axes, classes, titles):
         ax.imshow(cls.reshape(shape), origin="lower", cmap=cmap, vmin=-0.5, vmax=len(CLASSES) - 0.5,
                   extent=(r0[0], r0[1], r1[0], r1[1]), aspect="auto", interpolation="nearest")

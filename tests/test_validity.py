@@ -387,12 +387,14 @@ def _grade(scene, seed, n=N_PER_SCENE, batch=1024, margin_px=5.0):
     y = np.asarray(world.observe(jax.random.key(seed), pad).y)[: len(q)]  # noise-free readings
     f = np.asarray(world.features(pad))[: len(q)].reshape(len(q), spec.npts, 2)
     res = check_points(spec, q, y, margin_px=margin_px)
+    res0 = check_points(spec, q, y, margin_px=margin_px, min_obstacle=0)  # reported, not asserted
     return dict(
         scene=scene.name,
         occluded=_target_hidden_by_obstacle(scene, q).any(1),  # a target point hidden by the obstacle
         clear=~_polygon_hidden_by_obstacle(scene, q),  # no point of the feature polygon hidden
         true_margin=np.array([ref.signed_distance(p[: spec.ntarget], p[spec.ntarget :]) for p in f]),
         flagged=(np.asarray(res.reasons) & (Reason.OCCLUSION | Reason.MISSING)) != 0,
+        flagged_min0=(np.asarray(res0.reasons) & (Reason.OCCLUSION | Reason.MISSING)) != 0,
         decidable=np.asarray(res.n_obstacle) >= 3,
     )
 
@@ -420,8 +422,9 @@ def confusion(g) -> str:
         ("clear, image overlap < 0 px", clear & (tm < 0) & dec),
         ("clear, < 3 obstacle points", clear & ~dec),
     ]
-    lines = [f"{'truth':<36}{'n':>6}{'flagged':>9}{'passed':>8}"]
-    lines += [f"{name:<36}{m.sum():>6}{(m & flag).sum():>9}{(m & ~flag).sum():>8}" for name, m in rows]
+    f0 = g["flagged_min0"]
+    lines = [f"{'truth':<36}{'n':>6}{'flagged':>9}{'passed':>8}   {'flagged with min_obstacle=0':>10}"]
+    lines += [f"{name:<36}{m.sum():>6}{(m & flag).sum():>9}{(m & ~flag).sum():>8}   {(m & f0).sum():>10}" for name, m in rows]
     return "\n".join(lines)
 
 

@@ -123,7 +123,7 @@ def signed_distance(
     dirs, ok_d = _unit(diff, (am[:, None] & bm[None, :]).reshape(-1))
     a_lo, _, _, b_hi = extent(dirs)
     gap_d = jnp.where(ok_d, a_lo - b_hi, -big)
-    sd = jnp.maximum(jnp.max(gap_n, initial=-big), jnp.max(gap_d))
+    sd = jnp.maximum(jnp.max(gap_n, initial=-big), jnp.max(gap_d, initial=-big))
     # No valid axis at all: every delivered point of a coincides with every one of b.
     sd = jnp.where(jnp.any(ok_n) | jnp.any(ok_d), sd, 0.0)
     return jnp.where(jnp.any(am) & jnp.any(bm), sd, jnp.inf)
