@@ -13,6 +13,7 @@ import pytest
 from vmrrt import load_scene, World
 from vmrrt import servo
 from vmrrt.grade import Outcome, grade
+from vmrrt.run import direct_inputs, rollout_keys, run, world_for
 
 import reference_servo
 
@@ -20,29 +21,17 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 T_LONG, T_SHORT = 400, 60
 NOISE, OUTLIERS = 0.5, 0.2
 _Q_TOL = 2e-3  # rad; float32 kernel vs float64 reference over 60 closed-loop steps (readings at float32 q)
+_VMAP_TOL = 1e-4  # rad; batched and single programs differ only in float32 rounding of the small solves
 SEEDS = np.arange(30)
 
 
-def _scene(name):
-    return load_scene(os.path.join(ROOT, "scenes", f"{name}.xml"))
-
-
-def _direct(world, settings, seeds, horizon=T_LONG):
-    """Direct UVS for each seed: one vmapped call; returns (plan_s, plan_J, Rollout, Grades)."""
-    scene, obs = world.scene, world.observer()
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
-    start = jax.jit(jax.vmap(lambda k: servo.direct_start(jax.random.fold_in(k, 1), obs, scene.spec, scene.start_q, scene.goal_q)))
-    ps, pJ = start(keys)
-    f = servo.make_rollout(obs, scene.spec, settings, horizon)
-    q0 = jnp.tile(jnp.asarray(scene.start_q, jnp.float32), (len(seeds), 1))
-    r = f(keys, q0, ps, pJ, jnp.full(len(seeds), 2))
-    g = grade(world, np.asarray(r.trace.q), np.asarray(r.stop), np.asarray(r.steps))
-    return ps, pJ, r, g, f
+def _path(name):
+    return os.path.join(ROOT, "scenes", f"{name}.xml")
 
 
 @pytest.fixture(scope="module")
 def free():
-    return World(_scene("wam_free"), NOISE, OUTLIERS)
+    return world_for(_path("wam_free"), NOISE, OUTLIERS)
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +40,9 @@ def settings():
 
 
 @pytest.fixture(scope="module")
-def free_direct(free, settings):
-    return _direct(free, settings, SEEDS)
+def free_direct():
+    """Direct UVS on the scene without obstacle, seeds 0-29 in one call (shared with test_servo_run)."""
+    return run(_path("wam_free"), seed=0, rollouts=len(SEEDS), noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True, horizon=T_LONG)
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +75,7 @@ def test_rollout_matches_float64_reference(free, settings, short_fn):
 
 def test_true_jacobian_converges_at_the_gain_rate():
     """Noise-free, Ĵ = true Jacobian (no Broyden): e_t = (1 − λ)^t e_0 predicts the step count."""
-    world = World(_scene("wam_free"), 0.0, 0.0)
+    world = World(load_scene(_path("wam_free")), 0.0, 0.0)
     scene = world.scene
     st = servo.ServoSettings(gain=0.3, goal_tol_px=0.5, settle_steps=1, secant_step=1e9, max_step=1.0)
     q0 = np.asarray(scene.start_q, np.float32)
@@ -104,35 +94,34 @@ def test_true_jacobian_converges_at_the_gain_rate():
 
 
 def test_direct_uvs_succeeds_without_obstacle(free_direct):
-    _, _, r, g, _ = free_direct
+    g = free_direct.grades
     assert g.success.sum() >= 28, collections.Counter(Outcome(o).name for o in g.outcome)
-    assert np.all(np.isfinite(np.asarray(r.trace.q)))
+    assert np.all(np.isfinite(free_direct.trajectories.q))
 
 
-def test_direct_uvs_fails_by_occlusion_on_flagship(settings):
-    world = World(_scene("wam_occlusion"), NOISE, OUTLIERS)
-    _, _, r, g, _ = _direct(world, settings, SEEDS)
+def test_direct_uvs_fails_by_occlusion_on_flagship():
+    res = run(_path("wam_occlusion"), seed=0, rollouts=len(SEEDS), noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True,
+              horizon=T_LONG)
+    g = res.grades
     assert (g.outcome == Outcome.OCCLUSION).sum() >= 27, collections.Counter(Outcome(o).name for o in g.outcome)
-    assert np.all(g.first_occluded >= 0) or (g.outcome == Outcome.OCCLUSION).sum() >= 27
-    assert np.all(np.isfinite(np.asarray(r.trace.q)))
+    assert np.all(np.isfinite(res.trajectories.q))
 
 
-def test_vmap_equals_single_rollouts(free_direct, short_fn):
-    ps, pJ, r, _, _ = free_direct
+def test_vmap_equals_single_rollouts(free, free_direct, short_fn):
+    ps, pJ = direct_inputs(free, rollout_keys(0, len(SEEDS)))
+    q = free_direct.trajectories.q
     for i in (0, 17):
         key = jax.random.PRNGKey(int(SEEDS[i]))
-        one = short_fn(key[None], r.trace.q[i : i + 1, 0], ps[i : i + 1], pJ[i : i + 1], jnp.array([2]))
-        np.testing.assert_array_equal(np.asarray(one.trace.q[0]), np.asarray(r.trace.q[i, : T_SHORT + 1]))
-        np.testing.assert_array_equal(np.asarray(one.trace.trusted[0]), np.asarray(r.trace.trusted[i, :T_SHORT]))
+        one = short_fn(key[None], jnp.asarray(q[i : i + 1, 0]), ps[i : i + 1], pJ[i : i + 1], jnp.array([2]))
+        np.testing.assert_allclose(np.asarray(one.trace.q[0]), q[i, : T_SHORT + 1], atol=_VMAP_TOL)
+        np.testing.assert_array_equal(np.asarray(one.trace.trusted[0]), free_direct.trajectories.trusted[i, :T_SHORT])
 
 
 def test_no_recompilation_across_calls_of_one_shape(free_direct):
-    ps, pJ, r, _, f = free_direct
     before = servo._TRACES["rollout"]
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(SEEDS + 100))
-    with jax.log_compiles(False):
-        f(keys, r.trace.q[:, 0], ps, pJ, jnp.full(len(SEEDS), 2))
-        f(keys, r.trace.q[:, 0], ps + 1.0, pJ, jnp.full(len(SEEDS), 2))
+    for seed in (100, 200):
+        run(_path("wam_free"), seed=seed, rollouts=len(SEEDS), noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True,
+            horizon=T_LONG)
     assert servo._TRACES["rollout"] == before
 
 

@@ -91,13 +91,20 @@ class Grades:
     hidden: np.ndarray
 
 
-@functools.lru_cache(maxsize=4)
-def _margin_fn(nt: int, nob: int):
-    def one(y):
-        p = y.reshape(-1, 2)
-        return signed_distance(p[:nt], p[nt:])
+@functools.lru_cache(maxsize=16)
+def _truth_fn(world):
+    """One program per world: true features (N, ny), hidden points (N, npts), occlusion margin (N,)."""
+    nt, nob = world.spec.ntarget, world.spec.nobstacle
 
-    return jax.jit(jax.vmap(one))
+    def margin(y):
+        p = y.reshape(-1, 2)
+        return signed_distance(p[:nt], p[nt:]) if nob else jnp.asarray(jnp.inf, y.dtype)
+
+    def truth(q):
+        y = world.features(q)
+        return y, world.occlusion(q)[0], jax.vmap(margin)(y)
+
+    return jax.jit(truth)
 
 
 def _chunked(fn, q: np.ndarray) -> list[np.ndarray]:
@@ -146,16 +153,14 @@ def grade(world, q: np.ndarray, stop: np.ndarray, steps: np.ndarray, goal_q=None
         raise ValueError("the true goal features hold NaN: the target is behind the camera at the goal")
 
     flat = q.reshape(B * T1, nq)
-    y = _chunked(world.features, flat)[0].astype(np.float64)
-    hidden = _chunked(world.occlusion, flat)[0][:, :nt].reshape(B, T1, nt)
+    y, hidden, occ = _chunked(_truth_fn(world), flat)
+    y = y.astype(np.float64)
+    hidden = hidden[:, :nt].reshape(B, T1, nt)
+    occ = occ.astype(np.float64).reshape(B, T1)
     s = y[:, :ns].reshape(B, T1, nt, 2)
     w, h = spec.image_size
     per = np.minimum(np.minimum(s[..., 0], w - s[..., 0]), np.minimum(s[..., 1], h - s[..., 1]))
     fov = np.where(np.isfinite(per), per, BEHIND_PX).min(axis=-1)  # (B, T1)
-    if spec.nobstacle:
-        occ = _chunked(_margin_fn(nt, spec.nobstacle), y.astype(np.float32))[0].reshape(B, T1)
-    else:
-        occ = np.full((B, T1), np.inf)
     lo, hi = spec.limits
     beyond = np.any((q < lo) | (q > hi), axis=-1)
     contact = world.contacts(q.reshape(B * T1, nq)).reshape(B, T1)

@@ -1,0 +1,98 @@
+"""Throughput of the UVS closed loop (vmrrt.servo): servo steps per second, observer included.
+
+B parallel direct-UVS rollouts of T control steps on the flagship scene (0.5 px noise, 20 %
+outliers), one shared 2-waypoint plan from the baseline's exploratory motions; every step
+measures through ``World.observer()`` (MJX kinematics, camlight, ray-cast visibility, noise and
+outliers), gates the readings, Broyden-updates Ĵ and steps q. The horizon is fixed (done-masked
+rollouts still measure), so a cell is B·T steps. Trajectories are kept (``Trace``), as ``run``
+does. Each cell: one warm-up call (compilation), then the median of ``--repeats`` timed calls.
+
+    python benchmarks/bench_servo.py            # B = 1 ... 1e5, T = 300
+    python benchmarks/bench_servo.py --quick    # B = 1 ... 1e3, 1 repeat
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vmrrt import servo
+from vmrrt.scene import load_scene
+from vmrrt.world import World
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _time(fn, repeats: int) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())  # compile + warm up
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), first
+
+
+def run(sizes, T: int, repeats: int, seed: int, scene_path: str):
+    scene = load_scene(scene_path)
+    world = World(scene, 0.5, 0.2)
+    obs = world.observer()
+    settings = servo.ServoSettings(noise_px=0.5)
+    ps, pJ = jax.jit(lambda k: servo.direct_start(k, obs, scene.spec, scene.start_q, scene.goal_q))(jax.random.PRNGKey(seed))
+    f = servo.make_rollout(obs, scene.spec, settings, T, record=True, shared_plan=True)
+    rows = []
+    for B in sizes:
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + B))
+        q0 = jnp.tile(jnp.asarray(scene.start_q, jnp.float32), (B, 1))
+        t, first = _time(lambda: f(keys, q0, ps, pJ, jnp.int32(2)), repeats)
+        rows.append(dict(B=B, T=T, seconds=t, compile_and_first_s=first, steps_per_s=B * T / t, seed=seed))
+        print(f"{B:>9d} {T:>5d} {t:>11.3f} {B * T / t:>14.3e} {first:>10.1f}", flush=True)
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="B = 1 ... 1e3, 1 repeat")
+    p.add_argument("--sizes", type=int, nargs="*", default=None, help="batch sizes (override)")
+    p.add_argument("--T", type=int, default=300, help="control steps per rollout")
+    p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scene", default=os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
+    p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/bench_servo[_<device>].json)")
+    a = p.parse_args(argv)
+    sizes = a.sizes or ([1, 10, 100, 1_000] if a.quick else [1, 10, 100, 1_000, 10_000, 100_000])
+    repeats = a.repeats or (1 if a.quick else 3)
+    dev = jax.devices()[0]
+    device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+    suffix = "" if dev.platform == "cpu" else "_" + getattr(dev, "device_kind", dev.platform).split()[-1].lower()
+    out = a.out or os.path.join(ROOT, "benchmarks", "results", f"bench_servo{suffix}.json")
+    print(f"device {device} x{jax.device_count()}, jax {jax.__version__}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}")
+    print(f"{'B':>9} {'T':>5} {'s/call':>11} {'steps/s':>14} {'first_s':>10}")
+    rows = run(sizes, a.T, repeats, a.seed, a.scene)
+    result = dict(
+        benchmark="bench_servo", date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        device=device, device_count=jax.device_count(), jax=jax.__version__, cpus=os.cpu_count(),
+        machine=platform.machine(), quick=a.quick, repeats=repeats, scene=os.path.basename(a.scene),
+        noise_px=0.5, outlier_ratio=0.2, rows=rows,
+    )
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    tmp = out + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(result, fh, indent=1)
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
