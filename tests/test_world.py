@@ -115,4 +115,5 @@ def test_jit_and_batch_sizes_compile_once(world, flagship):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-3)  # float32, other fusion order
     n = world._features._cache_size()
     world.features(q + 0.01)
+    world.features(around(flagship, 7, seed=5))      # 5 and 7 rows share the bucket of 8
     assert world._features._cache_size() == n

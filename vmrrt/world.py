@@ -7,7 +7,9 @@ camera poses at zero), pinhole projection from the camera's ``fovy`` and resolut
 * ``World.observer()`` for the planning side: ``(key, q) -> y``, readings only.
 * ``World.observe`` and the ground-truth methods for grading.
 
-Every batched method takes ``q`` of shape (B, nq) and compiles once per batch size.
+Every batched method takes ``q`` of shape (B, nq). Called from the host, batches are padded
+to the next power of two, so a method compiles once per bucket, not per batch size; called
+inside a trace (``jit``, ``scan``), it runs on the traced batch as it is.
 """
 
 from __future__ import annotations
@@ -151,19 +153,19 @@ class World:
 
     def observe(self, key: jax.Array, q: jax.Array) -> Observation:
         """Readings with grading labels for a batch ``q`` (B, nq); see ``Observation``."""
-        return self._observe(key, self._check(q))
+        return _bucketed(lambda qq: self._observe(key, qq), self._check(q))
 
     def features(self, q: jax.Array) -> jax.Array:
         """Noise-free projection of every point, no visibility masking, NaN behind: (B, ny)."""
-        return self._features(self._check(q))
+        return _bucketed(self._features, self._check(q))
 
     def jacobian(self, q: jax.Array) -> jax.Array:
         """True visual-motor Jacobian dy/dq by ``jax.jacfwd``: (B, ny, nq)."""
-        return self._jacobian(self._check(q))
+        return _bucketed(self._jacobian, self._check(q))
 
     def occlusion(self, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         """True 3D occlusion by ray casting: (hidden (B, npts), hidden by the obstacle (B, npts))."""
-        return self._occlusion(self._check(q))
+        return _bucketed(self._occlusion, self._check(q))
 
     def observer(self) -> Observer:
         """The planning side's camera: ``(key, q (B, nq)) -> y (B, ny)``, readings only."""
@@ -180,6 +182,17 @@ class World:
         if q.ndim != 2 or q.shape[1] != self.spec.nq:
             raise ValueError(f"q must have shape (B, {self.spec.nq}), got {q.shape}")
         return _contacts(self.scene, q)
+
+
+def _bucketed(fn, q: jax.Array):
+    """fn(q) with q padded (last row repeated) to the next power of two, sliced back to B rows."""
+    if isinstance(q, jax.core.Tracer) or q.shape[0] == 0:
+        return fn(q)
+    b = q.shape[0]
+    bucket = 1 << (b - 1).bit_length()
+    if bucket != b:
+        q = jnp.concatenate([q, jnp.repeat(q[-1:], bucket - b, axis=0)])
+    return jax.tree_util.tree_map(lambda a: a[:b], fn(q))
 
 
 def _random_choice(key: jax.Array, mask: jax.Array) -> jax.Array:
