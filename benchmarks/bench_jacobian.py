@@ -95,7 +95,7 @@ def main(argv=None):
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     cores = os.cpu_count() or 1
     peak = CPU_PEAK_GFLOPS_PER_CORE * cores if dev.platform == "cpu" else None
-    print(f"device {device}, {cores} CPU cores, jax {jax.__version__}")
+    print(f"device {device}, {cores} CPU cores, jax {jax.__version__}, load average {os.getloadavg()[0]:.1f}")
     print(f"{'est':>6} {'B':>7} {'memory':>7} {'K':>3} {'s/call':>9} {'est/s':>10} {'kflop/est':>10} {'GFLOP/s':>8} {'%peak':>6}")
     rows = []
     for mem in a.memory:
@@ -110,6 +110,7 @@ def main(argv=None):
                           f"{r['flops_per_estimate'] / 1e3:10.1f} {r['gflops']:8.2f} {frac}", flush=True)
     os.makedirs(os.path.dirname(a.out), exist_ok=True)
     meta = dict(device=device, platform=platform.platform(), cpu_cores=cores, jax=jax.__version__,
+                load_average=os.getloadavg(),
                 cpu_peak_gflops=peak, n_subsets=N_SUBSETS, n_iter=N_ITER, time=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     tmp = a.out + ".tmp"
     with open(tmp, "w") as f:

@@ -144,6 +144,8 @@ def estimate_jacobians(
       memory:      the raw samples (``vmrrt.memory.Memory``)
       q:           query joint angles, rad                                   (B, nq)
       y:           the queries' own readings to label, NaN pairs allowed     (B, ny)
+                   (labelling a memory sample? pass its row as ``exclude``, or it is
+                   its own nearest neighbour and pulls the fit towards itself)
       k:           neighbours per query, nq + 1 <= k <= capacity
       estimator:   "ls", "huber" or "tukey"
       radius:      largest neighbour distance in joint space, rad (None: unlimited)

@@ -4,11 +4,13 @@ The memory keeps what the observer delivered, NaN readings included (masked, nev
 imputed). Its arrays have a fixed capacity, so appending never changes shapes and never
 recompiles the kernels that read it.
 
-kNN is chunked brute force: ``O(B · capacity · nq)`` work and ``O(B · chunk)`` memory per
-call. It serves 1e3–1e6 samples (at 1e6 and B = 4096 a call is ~1.6e10 flops, seconds on a
-CPU, tens of milliseconds on a GPU). Beyond that, or for many small batches on a CPU, a
-spatial index over the filled samples (a uniform grid in joint space, whose cell is the
-kNN radius, or a k-d tree rebuilt as the memory grows) would replace it.
+kNN is chunked brute force: ``O(B · capacity · nq)`` distance work, a running top-k merge
+per chunk, and ``O(B · chunk)`` memory. It serves 1e3–1e6 samples, but its cost grows with
+the capacity, not with the neighbourhood: on one H100 the whole Tukey estimate falls from
+~4e5/s at memory 1e4 to ~1e5/s at 1e5 (kNN-bound), and a 1e6 memory would be ~1e4/s. Past
+~1e5 samples, a spatial index over the filled samples would replace it: a uniform grid in
+joint space with cells of the kNN radius (fixed-size cell lists, so shapes stay static),
+or a k-d tree rebuilt on the host as the memory grows.
 """
 
 from __future__ import annotations
