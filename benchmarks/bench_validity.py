@@ -86,13 +86,14 @@ def main(argv=None):
     repeats = a.repeats or (3 if a.quick else 5)
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
-    print(f"device {device} x{jax.device_count()}, jax {jax.__version__}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}")
+    print(f"device {device} x{jax.device_count()}, jax {jax.__version__}, {os.cpu_count()} CPUs, "
+          f"{platform.processor() or platform.machine()}, load average {os.getloadavg()[0]:.1f}")
     print(f"{'kind':>12} {'B':>9} {'ms/call':>11} {'points/s':>14}")
     rows = run(sizes, repeats, a.L, a.seed, a.edge_max)
     result = dict(
         benchmark="bench_validity", date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         device=device, device_count=jax.device_count(), jax=jax.__version__, cpus=os.cpu_count(),
-        machine=platform.machine(), quick=a.quick, repeats=repeats, rows=rows,
+        machine=platform.machine(), load_average=os.getloadavg(), quick=a.quick, repeats=repeats, rows=rows,
     )
     os.makedirs(os.path.dirname(a.out), exist_ok=True)
     tmp = a.out + ".tmp"
