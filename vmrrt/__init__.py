@@ -20,10 +20,12 @@ from vmrrt.estimate import Estimate, estimate_jacobians
 from vmrrt.jacobian import broyden
 from vmrrt.explore import explore
 from vmrrt.validity import check_edges, check_points
+from vmrrt.planner import Plan, PlannerSettings, plan, plan_with
 
 __all__ = [
     "Observation", "Reason", "Spec",
     "Scene", "SceneError", "load_scene", "World",
     "Memory", "Estimate", "estimate_jacobians", "broyden", "explore",
     "check_points", "check_edges",
+    "Plan", "PlannerSettings", "plan", "plan_with",
 ]

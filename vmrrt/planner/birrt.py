@@ -27,7 +27,7 @@ References:
 from __future__ import annotations
 
 import collections
-import functools
+import dataclasses
 import time
 
 import jax
@@ -37,7 +37,9 @@ import numpy as np
 from vmrrt.estimate import estimate_jacobians, estimate_one
 from vmrrt.explore import explore
 from vmrrt.memory import Memory, knn
+from vmrrt.planner.plan import Plan
 from vmrrt.planner.settings import PlannerSettings
+from vmrrt.planner.shortcut import shortcut
 from vmrrt.planner.tree import GOAL_ROW, START_ROW, Tree, TreeFull
 from vmrrt.types import Reason, Spec
 from vmrrt import validity
@@ -49,7 +51,7 @@ _STATS: collections.Counter = collections.Counter()  # kernel traces (tests read
 
 def _params(st: PlannerSettings) -> dict:
     """The traced numbers of the round kernel (changing them never recompiles)."""
-    names = ("step", "goal_bias", "other_tree_bias", "local_bias", "local_sigma", "sample_radius", "match_radius", "image_weight", "fit_radius", "replace_radius",
+    names = ("step", "keep_target_bias", "goal_bias", "other_tree_bias", "local_bias", "local_sigma", "sample_radius", "match_radius", "image_weight", "fit_radius", "replace_radius",
              "outlier_threshold", "outlier_min_px", "max_cond", "margin_px", "margin_rad", "min_singular")
     return {n: np.float32(getattr(st, n)) for n in names}
 
@@ -132,7 +134,7 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
     def run(memory, tq, ty, tJ, tn, key, box_lo, box_hi, roots, slot_q, slot_forced, slot_which, p):
         _STATS["round_traces"] += 1
         B = batch
-        k_rand, k_bias, k_new, k_chain = jax.random.split(key, 4)
+        k_rand, k_bias, k_new, k_keep = jax.random.split(key, 4)
         other = 1 - slot_which
         k_u, k_pick, k_local = jax.random.split(k_rand, 3)
         q_rand = jax.random.uniform(k_u, (B, spec.nq), minval=box_lo, maxval=box_hi)
@@ -159,6 +161,15 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
                          nearest(tq[1], ty[1], tn[1], q_dir, s_dir, p))
         qa, ya, Ja = tq[slot_which, near], ty[slot_which, near], tJ[slot_which, near]
         d = q_dir - qa
+        # visual-motor steering: with probability keep_target_bias the step is projected onto the
+        # null space of the near node's target-centroid Jacobian (to first order the target stays
+        # where it is in the image), so growth follows the thin sheet where the camera sees it
+        Jc = Ja[:, :ns].reshape(B, spec.ntarget, 2, spec.nq).mean(axis=1)  # (B, 2, nq)
+        proj = d - jnp.einsum("bij,bj->bi", jnp.linalg.pinv(Jc), jnp.einsum("bjk,bk->bj", Jc, d))
+        keep = jax.random.uniform(k_keep, (B,)) < p["keep_target_bias"]
+        d_len = jnp.linalg.norm(d, axis=1, keepdims=True)
+        proj = proj * d_len / jnp.maximum(jnp.linalg.norm(proj, axis=1, keepdims=True), 1e-9)
+        d = jnp.where((keep & ~slot_forced)[:, None], proj, d)
         dist = jnp.linalg.norm(d, axis=1)
         q_new = qa + d * jnp.minimum(1.0, p["step"] / jnp.maximum(dist, 1e-9))[:, None]
         # 3. the connect chain of the other tree towards the extension end (fits for both in one batch)
@@ -462,4 +473,74 @@ def _choose_requests(requests, E, radius):
     return chosen
 
 
-__all__ = ["solve", "OK", "REPLACED", "DROPPED", "NODATA"]
+def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goal_q,
+              settings: PlannerSettings | None = None, seed: int = 0, scene: str = "",
+              measurements: int = 0, exploratory_motions: int = 0) -> Plan:
+    """Plans from the start ``(start_q, start_y)`` to the goal image ``goal_s`` on raw data, model-free.
+
+    Args:
+      observer:    ``(key, q (B, nq)) -> y (B, ny)``: the camera (simulated or real)
+      spec:        joint limits, image size and point counts
+      start_y:     taught reading at the start, px                        (ny,)
+      goal_s:      taught target reading at the goal (s*), px             (ns,)
+      memory:      raw samples, e.g. from ``vmrrt.planner.problem.define`` (copied, never changed)
+      start_q:     start joint angles, rad                                (nq,)
+      goal_q:      goal joint angles (where s* was taught), rad           (nq,)
+      settings:    ``PlannerSettings`` (None: defaults)
+      seed:        seeds every random choice (same seed and round/sample budgets: same plan)
+      scene:       a name recorded in the plan
+      measurements, exploratory_motions: readings already taken (teaching, prefill), for the totals
+
+    Returns:
+      ``Plan``; unsolved plans carry ``failure_reason``.
+
+    Raises:
+      ValueError: shapes that do not match the spec, NaN readings or joint angles, a memory too
+        small, or a start or goal that is itself invalid (the message names its reasons).
+
+    References:
+      LaValle & Kuffner (RRT-Connect); Shademan & Jägersand (robust visual-motor planning).
+    """
+    st = settings or PlannerSettings()
+    if not isinstance(st, PlannerSettings):
+        raise ValueError(f"settings must be PlannerSettings, got {type(st).__name__}")
+    t0 = time.perf_counter()
+    r = solve(observer, spec, start_y, goal_s, memory, start_q=start_q, goal_q=goal_q, settings=st,
+              key=jax.random.fold_in(jax.random.key(int(seed)), 1), measurements=measurements, exploratory_motions=exploratory_motions)
+    trees = r["trees"]
+    q = np.zeros((0, spec.nq), np.float32)
+    y = np.zeros((0, spec.ny), np.float32)
+    J = np.zeros((0, spec.ny, spec.nq), np.float32)
+    fov = occ = np.zeros(0, np.float32)
+    raw = 0
+    if r["path_nodes"] is not None:
+        q = np.stack([trees[w].q[i] for w, i in r["path_nodes"]])
+        y = np.stack([trees[w].y[i] for w, i in r["path_nodes"]])
+        J = np.stack([trees[w].J[i] for w, i in r["path_nodes"]])
+        raw = len(q)
+        keep, chk = shortcut(spec, q, y, J, st)
+        q, y, J = q[keep], y[keep], J[keep]
+        fov, occ = chk["fov_margin"].astype(np.float32), chk["occlusion_margin"].astype(np.float32)
+    label = r["label"]
+    stats = r["stats"]
+    total = time.perf_counter() - t0
+    return Plan(
+        q=q, s=y[:, : spec.ns], o=y[:, spec.ns:], J=J, solved=r["path_nodes"] is not None,
+        failure_reason="" if r["path_nodes"] is not None else _failure(r), scene=scene, seed=int(seed),
+        edge_fov_margin=fov, edge_occlusion_margin=occ, rounds=r["rounds"], samples=r["samples"],
+        tree_sizes=np.array([t.n for t in trees], np.int64), raw_waypoints=raw,
+        measurements=int(stats["measurements"]), exploratory_motions=int(stats["exploratory_motions"]),
+        outliers_detected=int(np.sum(label == 2)), outliers_replaced=int(stats["outliers_replaced"]),
+        outliers_dropped=int(stats["outliers_dropped"]), plan_time_s=total - r["compile_s"],
+        compile_time_s=r["compile_s"], device_time_s=r["device_s"], explore_time_s=r["explore_s"],
+        trees={"start": trees[0].export(), "goal": trees[1].export()}, settings=dataclasses.asdict(st),
+    )
+
+
+def _failure(r) -> str:
+    top = ", ".join(f"{k} {v}" for k, v in r["reasons"].most_common(3))
+    sizes = "+".join(str(t.n) for t in r["trees"])
+    return f"{r['failure']}: the trees ({sizes} nodes) did not connect; most frequent rejections: {top or 'none'}"
+
+
+__all__ = ["solve", "plan_with", "OK", "REPLACED", "DROPPED", "NODATA"]

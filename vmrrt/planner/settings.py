@@ -19,6 +19,8 @@ class PlannerSettings:
       batch:            random samples per round, one device call for all (static)
       step:             largest joint-space length of one extension, rad
       connect_steps:    extensions of the other tree towards each new node per round (static)
+      keep_target_bias: probability that an extension step is projected onto the null space of the
+                        near node's target-centroid Jacobian (the target stays put in the image)
       goal_bias:        probability that a sample is the other tree's root
       other_tree_bias:  probability that a sample is a random node of the other tree (connects)
       local_bias:       probability that a sample is a random node of its own tree plus a Gaussian
@@ -78,6 +80,7 @@ class PlannerSettings:
     batch: int = 16
     step: float = 0.12
     connect_steps: int = 2
+    keep_target_bias: float = 0.5
     goal_bias: float = 0.1
     other_tree_bias: float = 0.3
     local_bias: float = 0.4
