@@ -1,0 +1,234 @@
+"""The robust visual-motor BiRRT: model-free contract, input checks, determinism, compilations,
+path order across the two trees, save/load, and a pinhole observer without MuJoCo.
+
+The statistical tests over seeded problems (success rates, dense ground-truth re-checks,
+outlier levels, least squares) live in test_planner_stats.py.
+"""
+
+import ast
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import vmrrt
+from vmrrt.memory import Memory
+from vmrrt.planner import Plan, PlannerSettings, birrt, define, plan_with
+from vmrrt.types import Spec
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")
+BLOCKED = os.path.join(ROOT, "scenes", "wam_blocked.xml")
+PLANNING_MODULES = ("settings", "tree", "birrt", "problem", "shortcut", "plan", "__init__")
+FORBIDDEN = ("mujoco", "vmrrt.world", "vmrrt.scene", "vmrrt.scenegen", "vmrrt._mjx")
+SHORT = PlannerSettings(max_rounds=12)  # a round budget: reproducible, cheap
+
+
+def _imports(path):
+    tree = ast.parse(open(path).read())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            yield node.module or ""
+
+
+def test_planning_modules_import_no_model():
+    for name in PLANNING_MODULES:
+        path = os.path.join(ROOT, "vmrrt", "planner", f"{name}.py")
+        for mod in _imports(path):
+            if name == "__init__" and mod == "vmrrt.planner.simulate":
+                continue  # the world glue is imported lazily by name only in simulate.py itself
+            assert not any(mod == f or mod.startswith(f + ".") for f in FORBIDDEN), f"{name}.py imports {mod}"
+
+
+def test_simulate_imports_world_only_inside_plan():
+    src = open(os.path.join(ROOT, "vmrrt", "planner", "simulate.py")).read()
+    top = [m for m in _imports_top(src)]
+    assert not any(m.startswith(("mujoco", "vmrrt.world", "vmrrt.scene")) for m in top), top
+
+
+def _imports_top(src):
+    for node in ast.parse(src).body:
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            yield node.module or ""
+
+
+@pytest.fixture(scope="module")
+def flagship():
+    scene = vmrrt.load_scene(FLAGSHIP)
+    world = vmrrt.World(scene, noise_px=0.5, outlier_ratio=0.2)
+    problem = define(jax.random.key(0), world.observer(), scene.spec, scene.start_q, scene.goal_q, SHORT)
+    return scene, world, problem
+
+
+def _plan(problem, settings=SHORT, seed=0, observer=None):
+    return plan_with(observer or problem.observer, problem.spec, problem.start_y, problem.goal_s, problem.memory,
+                     start_q=problem.start_q, goal_q=problem.goal_q, settings=settings, seed=seed)
+
+
+def _same(a: Plan, b: Plan):
+    for name in ("start", "goal"):
+        for k, v in a.trees[name].items():
+            np.testing.assert_array_equal(v, b.trees[name][k], err_msg=f"{name}.{k}")
+    np.testing.assert_array_equal(a.q, b.q)
+    assert a.measurements == b.measurements and a.rounds == b.rounds
+
+
+def test_same_seed_same_plan_and_grading_fields_do_not_matter(flagship):
+    scene, world, problem = flagship
+    a = _plan(problem)
+    # randomise every grading face of the world: the planner must never look at them
+    rng = np.random.default_rng(1)
+    saved = {n: getattr(world, n) for n in ("features", "jacobian", "occlusion", "contacts")}
+    try:
+        world.features = lambda q: jnp.asarray(rng.normal(size=(len(q), scene.spec.ny)))
+        world.jacobian = lambda q: jnp.asarray(rng.normal(size=(len(q), scene.spec.ny, scene.spec.nq)))
+        world.occlusion = lambda q: (rng.random((len(q), scene.spec.npts)) < 0.5,) * 2
+        world.contacts = lambda q: rng.random(len(q)) < 0.5
+        b = _plan(problem)
+    finally:
+        for n, f in saved.items():
+            setattr(world, n, f)
+    _same(a, b)
+    assert a.tree_sizes.sum() > 2, "the trees should grow in 12 rounds"
+    c = _plan(problem, seed=1)
+    assert not all(np.array_equal(a.trees["start"]["q"], c.trees["start"]["q"]) for _ in [0]) or a.rounds == 0
+
+
+def test_compilations_flat_across_rounds_and_plans(flagship):
+    _, _, problem = flagship
+    _plan(problem)  # warm
+    traces = birrt._STATS["round_traces"]
+    n_compiled = len(birrt._COMPILED)
+    from vmrrt import validity
+
+    v_traces = dict(validity._TRACES)
+    with jax.log_compiles(False):
+        _plan(problem, settings=SHORT.replace(max_rounds=20), seed=3)
+        _plan(problem, settings=SHORT.replace(max_rounds=5, margin_px=12.0, step=0.1), seed=4)
+    assert birrt._STATS["round_traces"] == traces
+    assert len(birrt._COMPILED) == n_compiled
+    assert dict(validity._TRACES) == v_traces
+
+
+def test_invalid_inputs_refused(flagship):
+    scene, _, problem = flagship
+    spec = problem.spec
+    bad_start = problem.start_y.copy()
+    bad_start[: spec.ns : 2] += 600.0  # the target leaves the image
+    with pytest.raises(ValueError, match="start is invalid.*FOV"):
+        plan_with(problem.observer, spec, bad_start, problem.goal_s, problem.memory, start_q=problem.start_q,
+                  goal_q=problem.goal_q, settings=SHORT)
+    nan_start = problem.start_y.copy()
+    nan_start[0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        plan_with(problem.observer, spec, nan_start, problem.goal_s, problem.memory, start_q=problem.start_q,
+                  goal_q=problem.goal_q, settings=SHORT)
+    with pytest.raises(ValueError, match="goal_s must have shape"):
+        plan_with(problem.observer, spec, problem.start_y, problem.goal_s[:4], problem.memory,
+                  start_q=problem.start_q, goal_q=problem.goal_q, settings=SHORT)
+    with pytest.raises(ValueError, match="start_q"):
+        plan_with(problem.observer, spec, problem.start_y, problem.goal_s, problem.memory,
+                  start_q=np.full(spec.nq, np.nan), goal_q=problem.goal_q, settings=SHORT)
+    with pytest.raises(ValueError, match="settings"):
+        PlannerSettings(estimator="median")
+    # a goal image that the obstacle covers is refused before planning, with its reason
+    occluded = problem.goal_s.copy()
+    o = problem.memory.y[0, spec.ns:]
+    centre = np.nanmean(np.asarray(o).reshape(-1, 2), axis=0)
+    occluded = (occluded.reshape(-1, 2) - occluded.reshape(-1, 2).mean(0) + centre).reshape(-1)
+    with pytest.raises(ValueError, match="goal is invalid"):
+        plan_with(problem.observer, spec, problem.start_y, occluded, problem.memory, start_q=problem.start_q,
+                  goal_q=problem.goal_q, settings=SHORT)
+
+
+def test_path_order_across_trees_and_save_load(flagship, tmp_path):
+    scene, world, problem = flagship
+    st = PlannerSettings(max_rounds=250)
+    for seed in range(4):
+        r = birrt.solve(problem.observer, problem.spec, problem.start_y, problem.goal_s, problem.memory,
+                        start_q=problem.start_q, goal_q=problem.goal_q, settings=st, key=jax.random.key(seed))
+        if r["path_nodes"] is not None:
+            break
+    assert r["path_nodes"] is not None, r["failure"]
+    trees = r["trees"]
+    rows = [int(trees[w].row[i]) for w, i in r["path_nodes"]]
+    assert rows[0] == -1 and rows[-1] == -2, "start first, goal last"
+    assert len(set(rows)) == len(rows), "no data point twice"
+    for a, b in zip(rows[:-1], rows[1:]):
+        assert (a, b) in r["checked"] or (b, a) in r["checked"], f"edge {a}-{b} was never checked"
+    # the assembled path re-checked as a whole with its own Jacobians
+    q = np.stack([trees[w].q[i] for w, i in r["path_nodes"]])
+    y = np.stack([trees[w].y[i] for w, i in r["path_nodes"]])
+    J = np.stack([trees[w].J[i] for w, i in r["path_nodes"]])
+    e = vmrrt.check_edges(problem.spec, q[:-1], y[:-1], J[:-1], q[1:], y[1:], J[1:], L=st.L, margin_px=st.margin_px,
+                          margin_rad=st.margin_rad, min_singular=st.min_singular, singular=True)
+    assert bool(np.all(np.asarray(e.valid)))
+    np.testing.assert_allclose(q[0], problem.start_q)
+    np.testing.assert_allclose(q[-1], problem.goal_q)
+    # save / load round trip of a solved plan
+    p = _plan(problem, settings=st, seed=seed)
+    assert p.solved, p.failure_reason
+    path = tmp_path / "plan.npz"
+    p.save(path)
+    p2 = Plan.load(path)
+    for f in ("q", "s", "o", "J", "edge_fov_margin", "edge_occlusion_margin", "tree_sizes"):
+        np.testing.assert_array_equal(getattr(p, f), getattr(p2, f))
+    for n in ("solved", "failure_reason", "rounds", "samples", "measurements", "outliers_detected", "plan_time_s",
+              "settings", "seed", "scene"):
+        assert getattr(p, n) == getattr(p2, n), n
+    _same(p, p2)
+    d = p2.as_dict()
+    assert set(d) == {"scene", "seed", "solved", "plan_time_s", "waypoints", "path_q", "path_s", "min_fov_margin_px",
+                      "min_occlusion_margin_px", "measurements", "outliers_detected", "exploratory_motions",
+                      "failure_reason"}
+    assert d["waypoints"] == len(d["path_q"]) == len(d["path_s"]) and d["min_occlusion_margin_px"] >= st.margin_px
+
+
+def test_blocked_scene_terminates_with_reason():
+    st = PlannerSettings(max_rounds=60)
+    p = vmrrt.plan(BLOCKED, seed=0, noise_px=0.5, settings=st)
+    assert not p.solved
+    assert p.rounds <= st.max_rounds and "round budget" in p.failure_reason
+    assert p.as_dict()["failure_reason"] and p.waypoints == 0
+
+
+# ---- a pinhole observer without MuJoCo -----------------------------------------------------------
+
+PIN_SPEC = Spec(q_low=(-1.0,) * 4, q_high=(1.0,) * 4, image_size=(640, 480), ntarget=4, nobstacle=0)
+_TARGET = jnp.array([[0.12, 0.10, 0.0], [-0.1, 0.11, 0.0], [-0.11, -0.09, 0.0], [0.1, -0.12, 0.0]])
+
+
+def pinhole_observer(key, q):
+    """A 4-DOF camera arm: base yaw and pitch swing a 1.5 m boom, the elbow changes its length, the
+    wrist rolls the camera; the camera looks at the target plane z = 0 through a 400 px pinhole."""
+    yaw, pitch, ext, roll = (q[:, i] for i in range(4))
+    r = 1.5 + 0.2 * ext
+    pos = jnp.stack([r * jnp.sin(0.4 * yaw), r * jnp.sin(0.3 * pitch), -r * jnp.cos(0.4 * yaw) * jnp.cos(0.3 * pitch)], -1)
+    rel = _TARGET[None] - pos[:, None]  # (B, 4, 3) camera at pos looking along +z (roughly at the target)
+    c, s = jnp.cos(0.5 * roll)[:, None], jnp.sin(0.5 * roll)[:, None]
+    x, y = c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1]
+    z = rel[..., 2]
+    u, v = 320 + 400 * x / z, 240 - 400 * y / z
+    noise = 0.3 * jax.random.normal(key, u.shape + (2,))
+    return (jnp.stack([u, v], -1) + noise).reshape(q.shape[0], -1)
+
+
+def test_plans_against_a_pinhole_observer_without_mujoco():
+    st = PlannerSettings(max_rounds=150, prefill_centres=24)
+    start, goal = np.array([-0.6, -0.3, 0.0, -0.4], np.float32), np.array([0.6, 0.4, 0.3, 0.5], np.float32)
+    problem = define(jax.random.key(0), pinhole_observer, PIN_SPEC, start, goal, st)
+    assert isinstance(problem.memory, Memory)
+    p = plan_with(pinhole_observer, PIN_SPEC, problem.start_y, problem.goal_s, problem.memory, start_q=start,
+                  goal_q=goal, settings=st, seed=0)
+    assert p.solved, p.failure_reason
+    np.testing.assert_allclose(p.q[0], start)
+    np.testing.assert_allclose(p.q[-1], goal)
+    truth = np.asarray(pinhole_observer(jax.random.key(9), jnp.asarray(p.q))) * 0 + np.asarray(
+        jax.vmap(lambda q: pinhole_observer(jax.random.key(0), q[None])[0])(jnp.asarray(p.q)))
+    assert np.all(np.abs(truth[:, 0::2] - 320) < 320) and np.all(np.abs(truth[:, 1::2] - 240) < 240)
