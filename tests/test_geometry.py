@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import reference_validity as ref
 
-from vmrrt.geometry import convex_hull, polygon_area, signed_distance
+from vmrrt.geometry import convex_hull, polygon_area, signed_distance, smallest_singular_value
 
 # float32 in image coordinates (|u|, |v| < 1e3 px, centred on the target first): the
 # issue's bar is 1e-3 px; observed errors are ~1e-4 px.
@@ -115,3 +115,20 @@ def test_convex_hull_matches_shapely():
         assert len(got) == len(wanted)
         assert np.abs(got[:, None] - wanted[None]).max(-1).min(1).max() < 1e-3  # each got is a wanted
         assert float(polygon_area(jnp.asarray(v), jnp.asarray(m))) == pytest.approx(want.area, rel=_AREA_RTOL)
+
+
+def test_smallest_singular_value_matches_numpy_svd():
+    rng = np.random.default_rng(5)
+    J = rng.normal(0, 300, size=(400, 8, 4))
+    J[::4, :, 0] *= 1e-3  # nearly singular
+    J[1::4, :, 1] = J[1::4, :, 2] * 0.999 + J[1::4, :, 1] * 0.001  # nearly dependent columns
+    J[2::4, :, 3] = 0.0  # exactly singular
+    want = np.linalg.svd(J, compute_uv=False)[:, -1]
+    got = np.asarray(jax.jit(jax.vmap(smallest_singular_value))(jnp.asarray(J, jnp.float32)))
+    # One-sided Jacobi works on J, not J^T J: the float32 error scales with sigma_max (measured
+    # 1.3e-7 sigma_max; eigvalsh of J^T J is off by 0.5 px/rad on the nearly singular ones).
+    sigma_max = np.linalg.svd(J, compute_uv=False)[:, 0].max()
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * sigma_max)
+    assert np.all(got[2::4] == 0.0)
+    wide = jnp.asarray(J[:3].transpose(0, 2, 1), jnp.float32)  # (4, 8): min(m, n) = 4 singular values
+    np.testing.assert_allclose(jax.vmap(smallest_singular_value)(wide), want[:3], rtol=1e-4, atol=1e-2)

@@ -18,7 +18,7 @@ from vmrrt.validity import UNBOUNDED, UNDECIDED_PX, check_edges, check_points, e
 SPEC = Spec(q_low=(-2.6, -2.0, -2.8, -0.9), q_high=(2.6, 2.0, 2.8, 3.1), image_size=(640, 480), ntarget=4, nobstacle=8)
 _PX_TOL = 1e-3  # float32 pixel coordinates < 1e3 (the bar for the signed distance)
 _RAD_TOL = 1e-6  # float32 angles of a few rad
-_SIG_RTOL = 1e-3  # float32 eigvalsh of J^T J: sigma_min^2 loses ~cond^2 * eps relative precision
+_SIG_RTOL = 1e-4  # float32 one-sided Jacobi: error ~1e-7 sigma_max (sigma_max ~ 300 here)
 
 
 def _random_points(rng, n, spec=SPEC, nan_rate=0.1):

@@ -39,6 +39,7 @@ import numpy as np
 
 _EPS = 1e-12  # squared length below which a point pair gives no axis (coincident points)
 _ANGLE_TOL = 1e-5  # rad; gift wrapping treats points this close to a hull edge's line as on it
+JACOBI_SWEEPS = 5  # one-sided Jacobi sweeps: 4 converge to float32 on 4-column Jacobians, one spare
 
 
 def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -188,4 +189,37 @@ def polygon_area(vertices: jax.Array, mask: jax.Array) -> jax.Array:
     return 0.5 * jnp.abs(jnp.sum(jnp.where(mask, cross, 0.0)))
 
 
-__all__ = ["delivered", "signed_distance", "convex_hull", "polygon_area"]
+def smallest_singular_value(J: jax.Array, sweeps: int = JACOBI_SWEEPS) -> jax.Array:
+    """Smallest of the min(m, n) singular values of a small matrix, by one-sided Jacobi.
+
+    Hestenes' method rotates pairs of columns until they are orthogonal; the singular
+    values are then the column norms. It works on J itself, not on J^T J, so in float32
+    the error is ~1e-7 sigma_max (squaring would make it ~1e-7 sigma_max^2 / sigma_min),
+    and it is elementwise arithmetic that vectorises under vmap (3x eigvalsh on CPU).
+
+    Args:
+      J:      matrix, e.g. the target rows of a visual-motor Jacobian   (m, n)
+      sweeps: static number of sweeps over all column pairs
+
+    Returns:
+      sigma_min                                                       ()
+
+    References:
+      M. R. Hestenes, Inversion of matrices by biorthogonalization, 1958;
+      J. Demmel, K. Veselic, Jacobi's method is more accurate than QR, 1992.
+    """
+    J = J if J.shape[0] >= J.shape[1] else J.T  # columns <= rows: n singular values
+    cols = [J[:, i] for i in range(J.shape[1])]
+    for _ in range(sweeps):
+        for p, q in itertools.combinations(range(len(cols)), 2):
+            a, b, g = cols[p] @ cols[p], cols[q] @ cols[q], cols[p] @ cols[q]
+            skip = jnp.abs(g) <= 1e-7 * jnp.sqrt(a * b) + 1e-30  # orthogonal to float32 precision, or zero
+            zeta = (b - a) / (2.0 * jnp.where(skip, 1.0, g))
+            t = jnp.where(skip, 0.0, jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta)))
+            c = jax.lax.rsqrt(1.0 + t * t)
+            cols[p], cols[q] = c * (cols[p] - t * cols[q]), c * (t * cols[p] + cols[q])
+    sq = jnp.min(jnp.stack([x @ x for x in cols]))
+    return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+
+__all__ = ["delivered", "signed_distance", "convex_hull", "polygon_area", "smallest_singular_value"]

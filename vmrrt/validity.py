@@ -39,7 +39,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from vmrrt.geometry import delivered, signed_distance
+from vmrrt.geometry import delivered, signed_distance, smallest_singular_value
 from vmrrt.types import Reason, Spec
 
 UNDECIDED_PX = -1.0e4  # px; margin where it cannot be computed (missing readings)
@@ -181,10 +181,7 @@ def singular_margin(J: jax.Array) -> jax.Array:
       sigma_min over min(ns, nq) singular values                  ()
     """
     finite = jnp.all(jnp.isfinite(J))
-    J = jnp.where(finite, J, 0.0)
-    gram = J.T @ J if J.shape[0] >= J.shape[1] else J @ J.T
-    lam = jnp.linalg.eigvalsh(gram)[0]
-    return jnp.where(finite, jnp.sqrt(jnp.maximum(lam, 0.0)), 0.0)
+    return jnp.where(finite, smallest_singular_value(jnp.where(finite, J, 0.0)), 0.0)
 
 
 def check_point(spec: Spec, q, y, J, th: Thresholds) -> PointValidity:
