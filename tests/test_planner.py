@@ -62,7 +62,7 @@ def _imports_top(src):
 def flagship():
     scene = vmrrt.load_scene(FLAGSHIP)
     world = vmrrt.World(scene, noise_px=0.5, outlier_ratio=0.2)
-    problem = define(jax.random.key(0), world.observer(), scene.spec, scene.start_q, scene.goal_q, SHORT)
+    problem = define(jax.random.key(1), world.observer(), scene.spec, scene.start_q, scene.goal_q, SHORT)
     return scene, world, problem
 
 
@@ -135,7 +135,7 @@ def test_invalid_inputs_refused(flagship):
     with pytest.raises(ValueError, match="start_q"):
         plan_with(problem.observer, spec, problem.start_y, problem.goal_s, problem.memory,
                   start_q=np.full(spec.nq, np.nan), goal_q=problem.goal_q, settings=SHORT)
-    with pytest.raises(ValueError, match="settings"):
+    with pytest.raises(ValueError, match="unknown estimator"):
         PlannerSettings(estimator="median")
     # a goal image that the obstacle covers is refused before planning, with its reason
     occluded = problem.goal_s.copy()

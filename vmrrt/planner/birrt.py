@@ -29,6 +29,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -298,7 +299,18 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                              radius=st.fit_radius, key=k_init, n_subsets=st.n_subsets, n_iter=st.n_iter)
     J_ends = np.asarray(est.J)
     y_pred = np.asarray(est.y_pred)
-    goal_y = np.concatenate([goal_s, y_pred[1, spec.ns:]]).astype(np.float32)
+    # obstacle readings at the goal: the median of the readings taken there (teaching), else the robust fit
+    at_goal = mv[:count] & (np.linalg.norm(mq[:count] - goal_q, axis=1) < 1e-6)
+    goal_o = y_pred[1, spec.ns:]
+    if at_goal.sum() >= 3:
+        o = my[:count][at_goal, spec.ns:].reshape(-1, spec.nobstacle, 2)
+        seen = np.all(np.isfinite(o), axis=-1)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(o, axis=0)
+        med[seen.sum(0) * 2 <= len(o)] = np.nan
+        goal_o = med.reshape(-1)
+    goal_y = np.concatenate([goal_s, goal_o]).astype(np.float32)
     ends_y = np.stack([start_y, goal_y])
     pv = check_points(spec, ends_q, ends_y, J=J_ends, margin_px=st.margin_px, margin_rad=st.margin_rad,
                       min_singular=st.min_singular)
