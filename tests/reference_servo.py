@@ -1,12 +1,11 @@
 """Slow, obviously correct float64 NumPy reference of the UVS rollout law (vmrrt.servo).
 
-Plain loops over steps and points, same law, same gates, same Broyden secant; readings come
-from the same observer with the same per-step keys (cast to float32 joint angles there).
+Plain loops over steps and points, same law, same gates, same Broyden secant. The readings are
+given (the kernel's recorded ones), so the comparison isolates the law from the camera.
 """
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 
 
@@ -23,8 +22,8 @@ def broyden_update(J, dq, dy, alpha, max_innovation):
     return J
 
 
-def rollout(observer, spec, st, horizon, key, q0, plan_s, plan_J, n_wp):
-    """Returns dict(q (T+1, nq), trusted (T, nt), wp (T,), stop, steps)."""
+def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp):
+    """Runs the law on given target readings (T, ns): dict(q (T+1, nq), trusted (T, nt), wp (T,), stop, steps)."""
     nt, nq = spec.ntarget, spec.nq
     lo = np.asarray(spec.q_low) + st.joint_margin
     hi = np.asarray(spec.q_high) - st.joint_margin
@@ -39,8 +38,8 @@ def rollout(observer, spec, st, horizon, key, q0, plan_s, plan_J, n_wp):
     short = settled = steps = 0
     stop = 0
     qs, trs, wps = [q.copy()], [], []
-    for t in range(horizon):
-        y = np.asarray(observer(jax.random.fold_in(key, t), q[None].astype(np.float32))[0], np.float64)
+    for t in range(len(readings)):
+        y = np.asarray(readings[t], np.float64)
         if stop:
             qs.append(q.copy()); trs.append(np.zeros(nt, bool)); wps.append(wp)
             continue

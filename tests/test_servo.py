@@ -21,7 +21,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 T_LONG, T_SHORT = 400, 60
 NOISE, OUTLIERS = 0.5, 0.2
 _Q_TOL = 2e-3  # rad; float32 kernel vs float64 reference over 60 closed-loop steps (readings at float32 q)
-_VMAP_TOL = 1e-4  # rad; batched and single programs differ only in float32 rounding of the small solves
+_VMAP_TOL = 2e-3  # rad; batched and single programs differ in float32 rounding (1e-6), which the Broyden loop grows
 SEEDS = np.arange(30)
 
 
@@ -60,37 +60,69 @@ def _stand_in_plan(world, n=3):
 
 
 def test_rollout_matches_float64_reference(free, settings, short_fn):
+    """Same readings (noise, 20 % outliers, the kernel's recorded ones) -> same law in float64."""
     q, s, J = _stand_in_plan(free, 3)
     for seed in (3, 11):
         key = jax.random.PRNGKey(seed)
         r = short_fn(key[None], jnp.asarray(q[:1]), jnp.asarray(s[None]), jnp.asarray(J[None]), jnp.array([3]))
-        ref = reference_servo.rollout(free.observer(), free.spec, settings, T_SHORT, key, q[0], s, J, 3)
+        ref = reference_servo.rollout(np.asarray(r.trace.s[0]), free.spec, settings, q[0], s, J, 3)
         live = ~np.asarray(r.trace.done[0])
         np.testing.assert_allclose(np.asarray(r.trace.q[0]), ref["q"], atol=_Q_TOL)
         np.testing.assert_array_equal(np.asarray(r.trace.trusted[0])[live], ref["trusted"][live])
         np.testing.assert_array_equal(np.asarray(r.trace.wp[0])[live], ref["wp"][live])
         assert int(r.stop[0]) == ref["stop"] and int(r.steps[0]) == ref["steps"]
         assert ref["wp"].max() >= 2  # the case switches waypoints
+        assert not ref["trusted"].all()  # and rejects outliers
 
 
-def test_true_jacobian_converges_at_the_gain_rate():
-    """Noise-free, Ĵ = true Jacobian (no Broyden): e_t = (1 − λ)^t e_0 predicts the step count."""
-    world = World(load_scene(_path("wam_free")), 0.0, 0.0)
-    scene = world.scene
+@pytest.fixture(scope="module")
+def test_fn(free, settings):
+    """One cheap test camera (true projection, no rays): clean for J1 >= start - 0.02, outlier bursts
+    (30 % of readings all random pixels) below, nothing delivered below start - 0.1."""
+    scene = free.scene
+    w, h = scene.spec.image_size
+    j1 = float(scene.start_q[0])
+
+    def observer(key, q):
+        y = free.features(q)
+        k1, k2 = jax.random.split(key)
+        burst = (jax.random.uniform(k1, (q.shape[0], 1)) < 0.3) & (q[:, :1] < j1 - 0.02)
+        junk = jax.random.uniform(k2, y.shape) * jnp.tile(jnp.array([w, h], y.dtype), y.shape[1] // 2)
+        return jnp.where(q[:, :1] < j1 - 0.1, jnp.nan, jnp.where(burst, junk, y))
+
     st = servo.ServoSettings(gain=0.3, goal_tol_px=0.5, settle_steps=1, secant_step=1e9, max_step=1.0)
+    return servo.make_rollout(observer, scene.spec, st, T_SHORT), st
+
+
+def test_true_jacobian_converges_at_the_gain_rate(free, test_fn):
+    """Noise-free, Ĵ = true Jacobian (no Broyden): e_t = (1 − λ)^t e_0 predicts the step count."""
+    f, st = test_fn
+    scene = free.scene
     q0 = np.asarray(scene.start_q, np.float32)
     q1 = (q0 + np.array([0.03, -0.02, 0.02, 0.03])).astype(np.float32)
     qs = jnp.asarray(np.stack([q0, q1]))
-    y, J = np.asarray(world.features(qs))[:, : scene.spec.ns], np.asarray(world.jacobian(qs))[:, : scene.spec.ns]
-    f = servo.make_rollout(world.observer(), scene.spec, st, T_SHORT)
+    y, J = np.asarray(free.features(qs))[:, : scene.spec.ns], np.asarray(free.jacobian(qs))[:, : scene.spec.ns]
     plan_s, plan_J = np.stack([y[0], y[1]]), np.stack([J[0], J[0]])
     r = f(jax.random.PRNGKey(0)[None], qs[:1], jnp.asarray(plan_s[None]), jnp.asarray(plan_J[None]), jnp.array([2]))
     e0 = np.linalg.norm((y[0] - y[1]).reshape(-1, 2), axis=1).max()
     predicted = int(np.ceil(np.log(st.goal_tol_px / e0) / np.log(1 - st.gain)))
     assert int(r.stop[0]) == servo.Stop.GOAL
     assert abs(int(r.steps[0]) - predicted) <= 1, (int(r.steps[0]), predicted, e0)
-    final = np.asarray(world.features(r.q))[0, : scene.spec.ns]
+    final = np.asarray(free.features(r.q))[0, : scene.spec.ns]
     assert np.linalg.norm((final - y[1]).reshape(-1, 2), axis=1).max() <= 0.5
+
+
+def test_lost_points_and_outlier_bursts_end_with_a_reason(free, test_fn):
+    """Servoing towards −J1 runs into outlier bursts, then loses every point: LOST, never NaN."""
+    f, _ = test_fn
+    q, s, J = _stand_in_plan(free, 3)
+    for seed in range(3):
+        r = f(jax.random.PRNGKey(seed)[None], jnp.asarray(q[:1]), jnp.asarray(s[None]), jnp.asarray(J[None]), jnp.array([3]))
+        assert np.all(np.isfinite(np.asarray(r.trace.q)))
+        assert int(r.stop[0]) == servo.Stop.LOST
+        assert not np.asarray(r.trace.trusted[0, 1:]).all()
+        g = grade(free, np.asarray(r.trace.q), np.asarray(r.stop), np.asarray(r.steps))
+        assert g.outcome[0] == Outcome.LOST
 
 
 def test_direct_uvs_succeeds_without_obstacle(free_direct):
@@ -113,6 +145,7 @@ def test_vmap_equals_single_rollouts(free, free_direct, short_fn):
     for i in (0, 17):
         key = jax.random.PRNGKey(int(SEEDS[i]))
         one = short_fn(key[None], jnp.asarray(q[i : i + 1, 0]), ps[i : i + 1], pJ[i : i + 1], jnp.array([2]))
+        np.testing.assert_allclose(np.asarray(one.trace.q[0, :10]), q[i, :10], atol=1e-4)
         np.testing.assert_allclose(np.asarray(one.trace.q[0]), q[i, : T_SHORT + 1], atol=_VMAP_TOL)
         np.testing.assert_array_equal(np.asarray(one.trace.trusted[0]), free_direct.trajectories.trusted[i, :T_SHORT])
 
@@ -123,32 +156,6 @@ def test_no_recompilation_across_calls_of_one_shape(free_direct):
         run(_path("wam_free"), seed=seed, rollouts=len(SEEDS), noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True,
             horizon=T_LONG)
     assert servo._TRACES["rollout"] == before
-
-
-def test_lost_points_and_outlier_bursts_end_with_a_reason(free, settings):
-    """Bursts of random readings, and every point lost once J1 has turned 0.1 rad: LOST, never NaN."""
-    base, scene = free.observer(), free.scene
-    w, h = scene.spec.image_size
-    q_lost = float(scene.start_q[0]) - 0.1
-
-    def observer(key, q):
-        y = base(key, q)
-        k1, k2 = jax.random.split(jax.random.fold_in(key, 7))
-        burst = jax.random.uniform(k1, (q.shape[0], 1)) < 0.3
-        junk = jax.random.uniform(k2, y.shape) * jnp.tile(jnp.array([w, h], y.dtype), y.shape[1] // 2)
-        y = jnp.where(burst, junk, y)
-        return jnp.where((q[:, :1] < q_lost), jnp.nan, y)
-
-    q, s, J = _stand_in_plan(free, 3)
-    f = servo.make_rollout(observer, scene.spec, settings, T_SHORT)
-    B = 4
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
-    r = f(keys, jnp.tile(jnp.asarray(q[:1]), (B, 1)), jnp.tile(jnp.asarray(s[None]), (B, 1, 1)),
-          jnp.tile(jnp.asarray(J[None]), (B, 1, 1, 1)), jnp.full(B, 3))
-    assert np.all(np.isfinite(np.asarray(r.trace.q)))
-    assert np.all(np.asarray(r.stop) == servo.Stop.LOST)
-    g = grade(free, np.asarray(r.trace.q), np.asarray(r.stop), np.asarray(r.steps))
-    assert np.all(g.outcome == Outcome.LOST)
 
 
 def test_bad_input_raises():
