@@ -1,6 +1,6 @@
 """The batched entry point: contract, errors, compilation; accuracy and labels on the world's data."""
 
-import os
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -70,11 +70,9 @@ def test_chunking_and_vmap_equal_a_loop(synthetic):
     np.testing.assert_array_equal(a.neighbor_idx, b.neighbor_idx)
     keys = jax.random.split(key, len(queries))  # the entry point's per-query keys
     nan = jnp.full(NY, jnp.nan)
+    one_query = jax.jit(functools.partial(estimate_one, estimator="tukey", n_subsets=16, n_iter=8))
     for i in range(len(queries)):
-        one = estimate_one(
-            keys[i], mem, jnp.asarray(queries[i]), nan, a.neighbor_idx[i], a.neighbor_idx[i] >= 0, 5.0, 1e3,
-            estimator="tukey", n_subsets=16, n_iter=8,
-        )
+        one = one_query(keys[i], mem, jnp.asarray(queries[i]), nan, a.neighbor_idx[i], a.neighbor_idx[i] >= 0, 5.0, 1e3)
         np.testing.assert_allclose(one["J"], a.J[i], rtol=1e-3, atol=1e-1)
 
 
@@ -122,7 +120,6 @@ def test_bad_input_raises(synthetic):
 
 # --------------------------------------------------------------- the world's standard data set
 
-SCENE = os.path.join(os.path.dirname(__file__), "..", "scenes", "wam_occlusion.xml")
 LEVELS = (0.1, 0.2, 0.3, 0.4)
 N_MEMORY, N_QUERIES, NOISE = 10_000, 256, 0.5
 
@@ -133,18 +130,18 @@ def _ball(rng, n, nq, r):
 
 
 @pytest.fixture(scope="module")
-def standard():
+def standard(flagship, world):
     """1e4 samples uniform in a 0.1 rad ball around an in-view configuration; 256 queries inside.
 
     The centre is the point of the start-goal segment where the whole target (and most
     obstacle corners) is delivered. One observe call per world, all of the same batch size.
     """
-    world_mod = pytest.importorskip("vmrrt.world")
-    scene = pytest.importorskip("vmrrt.scene").load_scene(SCENE)
+    from vmrrt.world import World
+
+    scene, clean = flagship, world  # the session's scene and noise-free world (tests/conftest.py)
     nq, nt = scene.spec.nq, scene.spec.ntarget
     rng = np.random.default_rng(0)
     n = N_MEMORY + N_QUERIES
-    clean = world_mod.World(scene)
     cand = np.stack([scene.start_q + t * (scene.goal_q - scene.start_q) for t in np.linspace(0, 1, 11)])
     vis = np.asarray(clean.observe(jax.random.key(0), np.resize(cand, (n, nq)).astype(np.float32)).visible)[:11]
     center = cand[int(np.argmax(np.where(vis[:, :nt].all(1), vis.sum(1), -1)))]
@@ -153,8 +150,8 @@ def standard():
     qa = np.concatenate([qm, qq]).astype(np.float32)
     data = {"clean": np.asarray(clean.observe(jax.random.key(1), qa).y)}
     for i, ratio in enumerate(LEVELS):
-        world = world_mod.World(scene, noise_px=NOISE, outlier_ratio=ratio)
-        data[ratio] = np.asarray(world.observe(jax.random.key(2 + i), qa).y)
+        noisy = World(scene, noise_px=NOISE, outlier_ratio=ratio)
+        data[ratio] = np.asarray(noisy.observe(jax.random.key(2 + i), qa).y)
     truth = np.asarray(clean.features(qa))[N_MEMORY:]
     J = np.asarray(clean.jacobian(qq.astype(np.float32)))
     return dict(qm=qa[:N_MEMORY], qq=qa[N_MEMORY:], data=data, truth=truth, J=J, nt=nt)

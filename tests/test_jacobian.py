@@ -90,7 +90,7 @@ def test_tukey_survives_40_percent_outliers_ls_does_not():
 
 def test_tukey_weights_flag_the_corrupted_readings():
     q0, dq, y, bad = neighbourhood(7, 0.3)
-    f = fit_tukey(jax.random.key(0), dq, y, np.ones(K, bool))
+    f = _fit["tukey"](jax.random.key(0), dq, y, np.ones(K, bool))
     far = bad & (np.asarray(f.u) > 0)  # every corrupted reading; random pixels are far off
     assert np.all(np.asarray(f.weights)[far] < 0.05)
     assert np.median(np.asarray(f.weights)[~bad]) > 0.8
@@ -135,12 +135,13 @@ def test_vmap_equals_loop_and_jit_equals_eager():
     keys = jax.random.split(jax.random.key(0), 4)
     batched = jax.vmap(functools.partial(fit, estimator="tukey"))(keys, dq, y, valid)
     for i in range(4):
-        eager = fit_tukey(keys[i], dq[i], y[i], valid[i])
         jitted = _fit["tukey"](keys[i], dq[i], y[i], valid[i])
-        assert relerr(batched.J[i], np.asarray(eager.J)) < _JIT_TOL
-        assert relerr(jitted.J, np.asarray(eager.J)) < _JIT_TOL
-    ls = fit_ls(dq[0], y[0], valid[0])
-    hub = fit_huber(keys[0], dq[0], y[0], valid[0])
+        assert relerr(batched.J[i], np.asarray(jitted.J)) < _JIT_TOL
+    eager = fit_tukey(keys[0], dq[0], y[0], valid[0])  # op by op: slow, so once
+    assert relerr(_fit["tukey"](keys[0], dq[0], y[0], valid[0]).J, np.asarray(eager.J)) < _JIT_TOL
+    ls = jax.jit(fit_ls)(dq[0], y[0], valid[0])  # the named wrappers are the same kernel
+    hub = jax.jit(fit_huber)(keys[0], dq[0], y[0], valid[0])
+    np.testing.assert_allclose(ls.J, _fit["ls"](None, dq[0], y[0], valid[0]).J, rtol=1e-5, atol=1e-3)
     assert ls.J.shape == hub.J.shape == (NY, NQ)
 
 
