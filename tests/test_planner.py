@@ -139,8 +139,8 @@ def test_invalid_inputs_refused(flagship):
         PlannerSettings(estimator="median")
     # a goal image that the obstacle covers is refused before planning, with its reason
     occluded = problem.goal_s.copy()
-    o = problem.memory.y[0, spec.ns:]
-    centre = np.nanmean(np.asarray(o).reshape(-1, 2), axis=0)
+    o = np.asarray(problem.memory.y[5:10, spec.ns:]).reshape(5, -1, 2)  # the goal's teaching readings
+    centre = np.nanmedian(np.nanmedian(o, axis=0), axis=0)
     occluded = (occluded.reshape(-1, 2) - occluded.reshape(-1, 2).mean(0) + centre).reshape(-1)
     with pytest.raises(ValueError, match="goal is invalid"):
         plan_with(problem.observer, spec, problem.start_y, occluded, problem.memory, start_q=problem.start_q,
