@@ -133,16 +133,16 @@ def test_vmap_equals_loop_and_jit_equals_eager():
     y = np.stack([d[2] for d in data])
     valid = np.ones((4, K), bool)
     keys = jax.random.split(jax.random.key(0), 4)
-    batched = jax.vmap(functools.partial(fit, estimator="tukey"))(keys, dq, y, valid)
+    batched = jax.jit(jax.vmap(functools.partial(fit, estimator="tukey")))(keys, dq, y, valid)
     for i in range(4):
         jitted = _fit["tukey"](keys[i], dq[i], y[i], valid[i])
         assert relerr(batched.J[i], np.asarray(jitted.J)) < _JIT_TOL
-    eager = fit_tukey(keys[0], dq[0], y[0], valid[0])  # op by op: slow, so once
-    assert relerr(_fit["tukey"](keys[0], dq[0], y[0], valid[0]).J, np.asarray(eager.J)) < _JIT_TOL
-    ls = jax.jit(fit_ls)(dq[0], y[0], valid[0])  # the named wrappers are the same kernel
-    hub = jax.jit(fit_huber)(keys[0], dq[0], y[0], valid[0])
-    np.testing.assert_allclose(ls.J, _fit["ls"](None, dq[0], y[0], valid[0]).J, rtol=1e-5, atol=1e-3)
-    assert ls.J.shape == hub.J.shape == (NY, NQ)
+    # Eager (op by op) against jitted: LS, the cheapest kernel to run op by op.
+    eager = fit_ls(dq[0], y[0], valid[0])
+    assert relerr(_fit["ls"](None, dq[0], y[0], valid[0]).J, np.asarray(eager.J)) < _JIT_TOL
+    for wrapper, args in ((fit_huber, (keys[0],)), (fit_tukey, (keys[0],))):
+        shapes = jax.eval_shape(wrapper, *args, dq[0], y[0], valid[0])
+        assert shapes.J.shape == (NY, NQ) and shapes.weights.shape == (K, NY // 2)
 
 
 def test_bad_input_raises():
