@@ -22,7 +22,9 @@ the signed distance of P and Q is the signed distance from the origin to D):
 
 Degenerate sets (a point, a segment, two collinear sets) are covered by the same
 argument. Undelivered points (NaN pairs or ``mask`` False) take no part. Kernels
-are for one pair of point sets; batch axes come from ``jax.vmap``.
+are for one pair of point sets; batch axes come from ``jax.vmap``. Also here, with
+static sizes: ``convex_hull`` (gift wrapping, for plots and checks), ``polygon_area``
+and ``smallest_singular_value`` (one-sided Jacobi, the conditioning margin).
 
 References:
   S. Gottschalk, M. Lin, D. Manocha, OBBTree, SIGGRAPH 1996 (separating axes);
