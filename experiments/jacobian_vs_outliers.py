@@ -44,9 +44,9 @@ def ball(rng, n, nq, r):
 def in_view_centre(scene, world, batch):
     """The point of the start-goal segment where the whole target and most obstacle corners are delivered."""
     cand = np.stack([scene.start_q + t * (scene.goal_q - scene.start_q) for t in np.linspace(0, 1, 11)])
-    vis = np.asarray(world.observe(jax.random.key(0), np.resize(cand, (batch, cand.shape[1])).astype(np.float32)).visible)
+    vis = np.asarray(world.observe(jax.random.key(0), np.resize(cand, (batch, cand.shape[1])).astype(np.float32)).visible)[:11]
     nt = scene.spec.ntarget
-    return cand[int(np.argmax(np.where(vis[:11, :nt].all(1), vis.sum(1), -1)))]
+    return cand[int(np.argmax(np.where(vis[:, :nt].all(1), vis.sum(1), -1)))]
 
 
 def relative_errors(J, Jt, ok, nt):
