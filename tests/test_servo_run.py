@@ -82,10 +82,16 @@ def test_direct_fields_and_trajectories():
     assert tr.s_measured.shape == (30, 400, 8) and tr.s_true.shape == (30, 401, 8)
 
 
-@pytest.mark.skipif(not hasattr(vmrrt, "plan"), reason="the planner (vmrrt.plan) has not landed")
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("VMRRT_STATISTICAL") != "1",
+                    reason="30 plans take long on CPU: set VMRRT_STATISTICAL=1 to run the planned statistical test")
 def test_planned_execution_succeeds_on_flagship():
-    res = run(FLAGSHIP, seed=0, rollouts=1, noise_px=NOISE, outlier_ratio=OUTLIERS)
-    assert res.as_dict()["solved"] is True
+    """Flagship, seeds 0-29, 20 % outliers, 0.5 px noise: plan with seed s, execute it with rollout seed s."""
+    outcomes = []
+    for seed in range(30):
+        res = run(FLAGSHIP, seed=seed, rollouts=1, noise_px=NOISE, outlier_ratio=OUTLIERS)
+        outcomes.append("UNSOLVED" if res.grades is None else Outcome(int(res.grades.outcome[0])).name)
+    assert outcomes.count("SUCCESS") >= 28, outcomes
 
 
 def test_bad_input():

@@ -37,6 +37,7 @@ PLAN_FIELDS = ("scene", "seed", "solved", "plan_time_s", "waypoints", "path_q", 
 EXECUTION_FIELDS = ("executed", "success_rate", "final_error_px", "min_true_occlusion_margin_px",
                     "min_true_fov_margin_px", "failure_reasons", "occlusion_events", "joint_limit_violations")
 DEFAULT_HORIZON = 600
+MIN_BUCKET = 16  # smallest padded plan length
 DIRECT_DELTA, DIRECT_REPEATS = 0.02, 9  # exploratory motion (rad) and readings per configuration of the baseline
 
 
@@ -53,7 +54,7 @@ class Trajectories:
       wp:         waypoint servoed to                                       (R, T)
       done:       the rollout had stopped before step t                     (R, T)
       waypoints_s: the image waypoints executed (padded by repetition)      (R, Kmax, ns)
-      first_lost: first step at which the controller did not trust every target point, −1 (R,)
+      first_lost: first step with fewer than ``min_points`` trusted target points (the controller lost the target), −1 (R,)
       first_occluded: first step with a target point truly hidden, −1      (R,)
     """
 
@@ -170,6 +171,11 @@ def resolve_scene(scene) -> Scene:
     raise ValueError(f"scene must be a Scene or a path to an MJCF file, got {type(scene).__name__}")
 
 
+def plan_bucket(K: int) -> int:
+    """Padded plan length: the next power of two >= max(K, MIN_BUCKET), so plans of similar length share a compilation."""
+    return max(MIN_BUCKET, 1 << max(0, int(K) - 1).bit_length())
+
+
 def rollout_keys(seed: int, rollouts: int) -> jax.Array:
     """Keys of rollouts ``seed … seed + rollouts − 1``: (R, 2) uint32."""
     return jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + rollouts))
@@ -233,7 +239,8 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
         q_plan = np.asarray(the_plan.q)
         if q_plan.ndim != 2 or q_plan.shape[1] != spec.nq:
             raise ValueError(f"plan joint waypoints have shape {q_plan.shape}; the scene has nq = {spec.nq}")
-        s, J, K = pad_plan(np.asarray(the_plan.s)[:, : spec.ns], np.asarray(the_plan.J))
+        K = len(q_plan)
+        s, J, K = pad_plan(np.asarray(the_plan.s)[:, : spec.ns], np.asarray(the_plan.J), plan_bucket(K))
         r = _rollout_fn(world, settings, int(horizon), True)(keys, q0, jnp.asarray(s), jnp.asarray(J), jnp.int32(K))
         waypoints_s = np.broadcast_to(s, (R,) + s.shape)
 
@@ -268,5 +275,5 @@ def _get_plan(scene: Scene, plan, **kw):
     return make_plan(scene, **kw)
 
 
-__all__ = ["EXECUTION_FIELDS", "PLAN_FIELDS", "RunResult", "Trajectories", "direct_inputs", "resolve_scene",
+__all__ = ["EXECUTION_FIELDS", "PLAN_FIELDS", "RunResult", "Trajectories", "direct_inputs", "plan_bucket", "resolve_scene",
            "rollout_keys", "run", "world_for"]

@@ -183,7 +183,7 @@ class Rollout:
       stop:       ``Stop`` code                                     ()
       steps:      motions made                                      ()
       wp:         final waypoint index                              ()
-      first_short: first step with fewer than all target points trusted, −1 if none ()
+      first_short: first step with fewer than ``min_points`` trusted target points (the target lost), −1 ()
       trace:      per-step record, or None when not recorded
     """
 
@@ -332,7 +332,7 @@ def rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: in
         y = observer(jax.random.fold_in(key, t), state.q[None])[0]
         q = state.q
         new, (s, trusted, wp, e_max, done) = step(settings, spec, plan_s, plan_J, n_wp, state, y)
-        first = jnp.where((first < 0) & ~done & ~jnp.all(trusted), t, first)
+        first = jnp.where((first < 0) & ~done & (jnp.sum(trusted) < settings.min_points), t, first)
         out = (q, s, trusted, wp, e_max, done) if record else None
         return (new, first), out
 
