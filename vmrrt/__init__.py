@@ -21,6 +21,9 @@ from vmrrt.jacobian import broyden
 from vmrrt.explore import explore
 from vmrrt.validity import check_edges, check_points
 from vmrrt.planner import Plan, PlannerSettings, plan, plan_with
+from vmrrt.servo import ServoSettings, Stop
+from vmrrt.grade import Outcome
+from vmrrt.run import RunResult, run  # binds vmrrt.run to the function; the module stays importable by name
 
 __all__ = [
     "Observation", "Reason", "Spec",
@@ -28,4 +31,5 @@ __all__ = [
     "Memory", "Estimate", "estimate_jacobians", "broyden", "explore",
     "check_points", "check_edges",
     "Plan", "PlannerSettings", "plan", "plan_with",
+    "ServoSettings", "Stop", "Outcome", "RunResult", "run",
 ]
