@@ -86,7 +86,7 @@ def teach(key: jax.Array, observer: Observer, q, n: int = 5, pad_to: int | None 
 
 
 def prefill_centres(key: jax.Array, start_q, goal_q, n: int, spread: float, limits) -> np.ndarray:
-    """Start, goal and ``n - 2`` centres about the start-goal segment (Gaussian, std ``spread``): (n, nq)."""
+    """Start, goal, 8 centres close around them, the rest about the start-goal segment (Gaussian, std ``spread``): (n, nq)."""
     start_q, goal_q = np.asarray(start_q, np.float32), np.asarray(goal_q, np.float32)
     k_t, k_n = jax.random.split(key)
     m = max(n - 2, 0)
@@ -95,6 +95,11 @@ def prefill_centres(key: jax.Array, start_q, goal_q, n: int, spread: float, limi
     c = start_q + t * (goal_q - start_q) + noise
     lo, hi = limits
     c = np.clip(c, lo, hi)
+    # the first centres sit close around start and goal (std spread / 5): the roots' Jacobians need
+    # neighbours beyond one exploration's 2 readings per joint to be robust to outliers
+    near = min(m, 8)
+    ends = np.where((np.arange(near) % 2 == 0)[:, None], start_q, goal_q)
+    c[:near] = np.clip(ends + noise[:near] / 5.0, lo, hi)
     return np.concatenate([start_q[None], goal_q[None], c])[:n].astype(np.float32)
 
 

@@ -113,7 +113,7 @@ class PlannerSettings:
     memory_capacity: int = 8192
     tree_capacity: int = 2048
 
-    max_rounds: int = 200
+    max_rounds: int = 400
     max_samples: int | None = None
     max_time_s: float | None = None
     max_measurements: int = 20000
