@@ -76,14 +76,15 @@ def main(argv=None):
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     suffix = "" if dev.platform == "cpu" else "_" + getattr(dev, "device_kind", dev.platform).split()[-1].lower()
     out = a.out or os.path.join(ROOT, "benchmarks", "results", f"bench_servo{suffix}.json")
-    print(f"device {device} x{jax.device_count()}, jax {jax.__version__}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}")
+    print(f"device {device} x{jax.device_count()}, jax {jax.__version__}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
+          f"load average {os.getloadavg()[0]:.1f}")
     print(f"{'B':>9} {'T':>5} {'s/call':>11} {'steps/s':>14} {'first_s':>10}")
     rows = run(sizes, a.T, repeats, a.seed, a.scene)
     result = dict(
         benchmark="bench_servo", date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         device=device, device_count=jax.device_count(), jax=jax.__version__, cpus=os.cpu_count(),
         machine=platform.machine(), quick=a.quick, repeats=repeats, scene=os.path.basename(a.scene),
-        noise_px=0.5, outlier_ratio=0.2, rows=rows,
+        noise_px=0.5, outlier_ratio=0.2, load_average=list(os.getloadavg()), rows=rows,
     )
     os.makedirs(os.path.dirname(out), exist_ok=True)
     tmp = out + ".tmp"
