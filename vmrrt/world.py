@@ -32,22 +32,15 @@ RAY_GROUPS = (1, 1, 1, 0, 0, 0)  # geom groups the visibility rays see: markers 
 OCCLUSION_EPS = 1e-3              # a point is hidden iff 0 <= ray distance < 1 - eps (points lie on surfaces)
 
 
-class World:
-    """The simulated robot and camera of one scene.
+class _Camera:
+    """The compiled kinematics, projection, rays and measurement model of one scene.
 
-    Args:
-      scene:         a loaded ``Scene``
-      noise_px:      standard deviation of the Gaussian pixel noise
-      outlier_ratio: fraction of measurements (rows of ``y``) that are corrupted
+    Shared by every ``World`` of the scene (noise and outlier ratio are traced arguments), so a
+    second world of the same scene compiles nothing.
     """
 
-    def __init__(self, scene: Scene, noise_px: float = 0.0, outlier_ratio: float = 0.0):
-        if not np.isfinite(noise_px) or noise_px < 0:
-            raise ValueError(f"noise_px must be a finite number >= 0, got {noise_px}")
-        if not 0.0 <= outlier_ratio <= 1.0:
-            raise ValueError(f"outlier_ratio must be in [0, 1], got {outlier_ratio}")
+    def __init__(self, scene: Scene):
         self.scene, self.spec = scene, scene.spec
-        self.noise_px, self.outlier_ratio = float(noise_px), float(outlier_ratio)
         self._m = mjx.put_model(scene.model, impl="jax")
         self._d0 = mjx.make_data(self._m)
         self._qpos0 = jnp.asarray(scene.qpos_default)
@@ -124,12 +117,12 @@ class World:
         hidden = (dist >= 0) & (dist < 1.0 - OCCLUSION_EPS)
         return uv, front & inside & ~hidden
 
-    def _corrupt_one(self, key: jax.Array, uv: jax.Array, visible: jax.Array):
+    def _corrupt_one(self, key: jax.Array, uv: jax.Array, visible: jax.Array, noise_px, outlier_ratio):
         """Noise and outliers for one measurement: (y (ny,), corrupted_points (npts,), corrupted ())."""
         k_noise, k_row, k_pick, k_force, k_kind, k_pix, k_swap = jax.random.split(key, 7)
         npts = uv.shape[0]
-        noisy = uv + self.noise_px * jax.random.normal(k_noise, uv.shape, uv.dtype)
-        row = (jax.random.uniform(k_row) < self.outlier_ratio) & jnp.any(visible)
+        noisy = uv + noise_px * jax.random.normal(k_noise, uv.shape, uv.dtype)
+        row = (jax.random.uniform(k_row) < outlier_ratio) & jnp.any(visible)
         pick = jax.random.bernoulli(k_pick, 0.5, (npts,)) & visible
         forced = jax.nn.one_hot(_random_choice(k_force, visible), npts, dtype=bool)
         pick = jnp.where(jnp.any(pick), pick, forced) & row
@@ -143,29 +136,53 @@ class World:
         y = jnp.where(visible[:, None], y, jnp.nan)
         return y.reshape(-1), pick, jnp.any(pick)
 
-    def _observe_batch(self, key: jax.Array, q: jax.Array) -> Observation:
+    def _observe_batch(self, key: jax.Array, q: jax.Array, noise_px, outlier_ratio) -> Observation:
         uv, visible = jax.vmap(self._visible_one)(q)
         keys = jax.random.split(key, q.shape[0])
-        y, points, rows = jax.vmap(self._corrupt_one)(keys, uv, visible)
+        corrupt = functools.partial(self._corrupt_one, noise_px=noise_px, outlier_ratio=outlier_ratio)
+        y, points, rows = jax.vmap(corrupt)(keys, uv, visible)
         return Observation(y=y, visible=visible, corrupted_points=points, corrupted=rows)
 
-    # ---- public faces -------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=32)
+def _camera(scene: Scene) -> _Camera:
+    return _Camera(scene)
+
+
+class World:
+    """The simulated robot and camera of one scene.
+
+    Args:
+      scene:         a loaded ``Scene``
+      noise_px:      standard deviation of the Gaussian pixel noise
+      outlier_ratio: fraction of measurements (rows of ``y``) that are corrupted
+    """
+
+    def __init__(self, scene: Scene, noise_px: float = 0.0, outlier_ratio: float = 0.0):
+        if not np.isfinite(noise_px) or noise_px < 0:
+            raise ValueError(f"noise_px must be a finite number >= 0, got {noise_px}")
+        if not 0.0 <= outlier_ratio <= 1.0:
+            raise ValueError(f"outlier_ratio must be in [0, 1], got {outlier_ratio}")
+        self.scene, self.spec = scene, scene.spec
+        self.noise_px, self.outlier_ratio = float(noise_px), float(outlier_ratio)
+        self._cam = _camera(scene)
 
     def observe(self, key: jax.Array, q: jax.Array) -> Observation:
         """Readings with grading labels for a batch ``q`` (B, nq); see ``Observation``."""
-        return _bucketed(lambda qq: self._observe(key, qq), self._check(q))
+        cam = self._cam
+        return _bucketed(lambda qq: cam._observe(key, qq, self.noise_px, self.outlier_ratio), cam._check(q))
 
     def features(self, q: jax.Array) -> jax.Array:
         """Noise-free projection of every point, no visibility masking, NaN behind: (B, ny)."""
-        return _bucketed(self._features, self._check(q))
+        return _bucketed(self._cam._features, self._cam._check(q))
 
     def jacobian(self, q: jax.Array) -> jax.Array:
         """True visual-motor Jacobian dy/dq by ``jax.jacfwd``: (B, ny, nq)."""
-        return _bucketed(self._jacobian, self._check(q))
+        return _bucketed(self._cam._jacobian, self._cam._check(q))
 
     def occlusion(self, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         """True 3D occlusion by ray casting: (hidden (B, npts), hidden by the obstacle (B, npts))."""
-        return _bucketed(self._occlusion, self._check(q))
+        return _bucketed(self._cam._occlusion, self._cam._check(q))
 
     def observer(self) -> Observer:
         """The planning side's camera: ``(key, q (B, nq)) -> y (B, ny)``, readings only."""
