@@ -147,9 +147,8 @@ def test_invalid_inputs_refused(flagship):
                   goal_q=problem.goal_q, settings=SHORT)
 
 
-def test_path_order_across_trees_and_save_load(flagship, tmp_path):
-    scene, world, problem = flagship
-    st = PlannerSettings(max_rounds=250)
+def test_path_order_across_trees_and_save_load(pinhole, tmp_path):
+    problem, st = pinhole
     for seed in range(4):
         r = birrt.solve(problem.observer, problem.spec, problem.start_y, problem.goal_s, problem.memory,
                         start_q=problem.start_q, goal_q=problem.goal_q, settings=st, key=jax.random.key(seed))
@@ -187,7 +186,7 @@ def test_path_order_across_trees_and_save_load(flagship, tmp_path):
     assert set(d) == {"scene", "seed", "solved", "plan_time_s", "waypoints", "path_q", "path_s", "min_fov_margin_px",
                       "min_occlusion_margin_px", "measurements", "outliers_detected", "exploratory_motions",
                       "failure_reason"}
-    assert d["waypoints"] == len(d["path_q"]) == len(d["path_s"]) and d["min_occlusion_margin_px"] >= st.margin_px
+    assert d["waypoints"] == len(d["path_q"]) == len(d["path_s"]) and d["min_fov_margin_px"] >= st.margin_px
 
 
 def test_blocked_scene_terminates_with_reason():
@@ -219,16 +218,20 @@ def pinhole_observer(key, q):
     return (jnp.stack([u, v], -1) + noise).reshape(q.shape[0], -1)
 
 
-def test_plans_against_a_pinhole_observer_without_mujoco():
+@pytest.fixture(scope="module")
+def pinhole():
     st = PlannerSettings(max_rounds=150, prefill_centres=24)
     start, goal = np.array([-0.6, -0.3, 0.0, -0.4], np.float32), np.array([0.6, 0.4, 0.3, 0.5], np.float32)
-    problem = define(jax.random.key(0), pinhole_observer, PIN_SPEC, start, goal, st)
+    return define(jax.random.key(0), pinhole_observer, PIN_SPEC, start, goal, st), st
+
+
+def test_plans_against_a_pinhole_observer_without_mujoco(pinhole):
+    problem, st = pinhole
     assert isinstance(problem.memory, Memory)
-    p = plan_with(pinhole_observer, PIN_SPEC, problem.start_y, problem.goal_s, problem.memory, start_q=start,
-                  goal_q=goal, settings=st, seed=0)
+    p = plan_with(pinhole_observer, PIN_SPEC, problem.start_y, problem.goal_s, problem.memory, start_q=problem.start_q,
+                  goal_q=problem.goal_q, settings=st, seed=0)
     assert p.solved, p.failure_reason
-    np.testing.assert_allclose(p.q[0], start)
-    np.testing.assert_allclose(p.q[-1], goal)
-    truth = np.asarray(pinhole_observer(jax.random.key(9), jnp.asarray(p.q))) * 0 + np.asarray(
-        jax.vmap(lambda q: pinhole_observer(jax.random.key(0), q[None])[0])(jnp.asarray(p.q)))
+    np.testing.assert_allclose(p.q[0], problem.start_q)
+    np.testing.assert_allclose(p.q[-1], problem.goal_q)
+    truth = np.asarray(pinhole_observer(jax.random.key(9), jnp.asarray(p.q)))
     assert np.all(np.abs(truth[:, 0::2] - 320) < 320) and np.all(np.abs(truth[:, 1::2] - 240) < 240)

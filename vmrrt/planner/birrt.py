@@ -52,7 +52,7 @@ _STATS: collections.Counter = collections.Counter()  # kernel traces (tests read
 
 def _params(st: PlannerSettings) -> dict:
     """The traced numbers of the round kernel (changing them never recompiles)."""
-    names = ("step", "keep_target_bias", "goal_bias", "other_tree_bias", "local_bias", "local_sigma", "sample_radius", "match_radius", "image_weight", "fit_radius", "replace_radius",
+    names = ("step", "connect_radius", "keep_target_bias", "goal_bias", "other_tree_bias", "local_bias", "local_sigma", "sample_radius", "match_radius", "image_weight", "fit_radius", "replace_radius",
              "outlier_threshold", "outlier_min_px", "max_cond", "margin_px", "margin_rad", "min_singular")
     return {n: np.float32(getattr(st, n)) for n in names}
 
@@ -193,13 +193,16 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         prev_J = jnp.concatenate([Jb[:, None], ch["J"][:, :-1]], axis=1)
         flat = lambda a: a.reshape((B * C,) + a.shape[2:])  # noqa: E731
         cat = lambda a, b: jnp.concatenate([a, flat(b)])  # noqa: E731
-        ev = edges(cat(qa, prev_q), cat(ya, prev_y), cat(Ja, prev_J), cat(new["q"], ch["q"]), cat(new["y"], ch["y"]),
-                   cat(new["J"], ch["J"]), p)
+        cat3 = lambda a, b, c: jnp.concatenate([a, flat(b), c])  # noqa: E731
+        # ... and the direct edge from the new data point to the other tree's nearest node
+        ev = edges(cat3(qa, prev_q, new["q"]), cat3(ya, prev_y, new["y"]), cat3(Ja, prev_J, new["J"]),
+                   cat3(new["q"], ch["q"], qb), cat3(new["y"], ch["y"], yb), cat3(new["J"], ch["J"], Jb), p)
         ext = jax.tree.map(lambda a: a[:B], ev)
-        ce = jax.tree.map(lambda a: a[B:].reshape((B, C) + a.shape[1:]), ev)
+        ce = jax.tree.map(lambda a: a[B:B + B * C].reshape((B, C) + a.shape[1:]), ev)
+        direct = ev.valid[B + B * C:] & (jnp.linalg.norm(new["q"] - qb, axis=1) <= p["connect_radius"])
         return dict(
             q_rand=q_rand, near=near, q_new=q_new, new=new, ext_valid=ext.valid, ext_reasons=ext.first_reasons,
-            bnear=bnear, chain=ch, chain_q=qc, reached=reached, chain_valid=ce.valid, chain_reasons=ce.first_reasons,
+            bnear=bnear, direct=direct, chain=ch, chain_q=qc, reached=reached, chain_valid=ce.valid, chain_reasons=ce.first_reasons,
         )
 
     return run
@@ -302,7 +305,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     # obstacle readings at the goal: the median of the readings taken there (teaching), else the robust fit
     at_goal = mv[:count] & (np.linalg.norm(mq[:count] - goal_q, axis=1) < 1e-6)
     goal_o = y_pred[1, spec.ns:]
-    if at_goal.sum() >= 3:
+    if at_goal.sum() >= 3 and spec.nobstacle > 0:
         o = my[:count][at_goal, spec.ns:].reshape(-1, spec.nobstacle, 2)
         seen = np.all(np.isfinite(o), axis=-1)
         with np.errstate(all="ignore"), warnings.catch_warnings():
@@ -389,6 +392,10 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 break
             checked.add((int(X.row[near]), row))
             prev = int(out["bnear"][i])
+            if out["direct"][i]:  # the new data point sees the other tree directly
+                checked.add((row, int(Y.row[prev])))
+                solution = (w, n_new, prev, False)
+                break
             for c_ in range(st.connect_steps):
                 cstat = int(ch["status"][i, c_])
                 _count_label(label, stats, ch, i, c_)
@@ -406,7 +413,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 checked.add((int(Y.row[prev]), crow))
                 prev = nxt
                 if out["reached"][i, c_]:
-                    solution = (w, n_new, prev)
+                    solution = (w, n_new, prev, True)  # both trees hold the new data point
                     break
             if solution is not None or failure is not None:
                 break
@@ -436,9 +443,9 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     total_s = time.perf_counter() - t_start
     path_nodes = None
     if solution is not None:
-        w, n_x, n_y = solution
+        w, n_x, n_y, shared = solution
         px = [(w, j) for j in trees[w].path(n_x)]
-        py = [(1 - w, j) for j in trees[1 - w].path(n_y)][::-1][1:]  # skip the shared data point
+        py = [(1 - w, j) for j in trees[1 - w].path(n_y)][::-1][int(shared):]  # the shared data point once
         path_nodes = px + py if w == 0 else (px + py)[::-1]
     elif failure is None:
         failure = "no solution"

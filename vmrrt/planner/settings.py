@@ -19,6 +19,8 @@ class PlannerSettings:
       batch:            random samples per round, one device call for all (static)
       step:             largest joint-space length of one extension, rad
       connect_steps:    extensions of the other tree towards each new node per round (static)
+      connect_radius:   a new node within this distance of the other tree's nearest node tries the
+                        direct edge between the two data points as well, rad
       keep_target_bias: probability that an extension step is projected onto the null space of the
                         near node's target-centroid Jacobian (the target stays put in the image)
       goal_bias:        probability that a sample is the other tree's root
@@ -80,6 +82,7 @@ class PlannerSettings:
     batch: int = 16
     step: float = 0.12
     connect_steps: int = 2
+    connect_radius: float = 0.3
     keep_target_bias: float = 0.5
     goal_bias: float = 0.1
     other_tree_bias: float = 0.3
