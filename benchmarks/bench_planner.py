@@ -1,0 +1,94 @@
+"""Planner benchmark: plan time (median, p95, after compilation), success with a Wilson interval,
+samples per second through the batched round call, device versus host time, cold start.
+
+  python benchmarks/bench_planner.py --seeds 200 --outliers 0 0.2 [--variants 0]
+
+Writes benchmarks/results/bench_planner[_TAG].json and prints a table. Each row of the JSON's
+"trials" is one plan with its seed and settings; timings name the device they came from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+import vmrrt
+from vmrrt.planner import PlannerSettings
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return c - h, c + h
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seeds", type=int, default=200)
+    ap.add_argument("--outliers", type=float, nargs="+", default=[0.0, 0.2])
+    ap.add_argument("--noise", type=float, default=0.5)
+    ap.add_argument("--variants", type=int, default=0, help="generated scene variants (scenegen seeds 0..N-1) besides the flagship")
+    ap.add_argument("--max-rounds", type=int, default=None)
+    ap.add_argument("--tag", default="")
+    args = ap.parse_args(argv)
+    st = PlannerSettings() if args.max_rounds is None else PlannerSettings(max_rounds=args.max_rounds)
+    scenes = [os.path.join(ROOT, "scenes", "wam_occlusion.xml")]
+    if args.variants:
+        from vmrrt.scenegen import generate
+
+        tmp = tempfile.mkdtemp()
+        scenes += [generate(v, tmp)[0].path for v in range(args.variants)]
+    device = f"{jax.devices()[0].device_kind} ({jax.default_backend()}), {os.cpu_count()} CPU cores, {platform.processor() or platform.machine()}"
+    trials, table = [], []
+    for path in scenes:
+        scene = vmrrt.load_scene(path)
+        for outliers in args.outliers:
+            t = time.perf_counter()
+            cold = vmrrt.plan(scene, seed=10_000, outlier_ratio=outliers, noise_px=args.noise, settings=st)
+            cold_s = time.perf_counter() - t
+            rows = []
+            for seed in range(args.seeds):
+                p = vmrrt.plan(scene, seed=seed, outlier_ratio=outliers, noise_px=args.noise, settings=st)
+                rows.append(dict(scene=scene.name, outliers=outliers, seed=seed, solved=p.solved, plan_time_s=p.plan_time_s,
+                                 device_time_s=p.device_time_s, explore_time_s=p.explore_time_s, rounds=p.rounds,
+                                 samples=p.samples, measurements=p.measurements, waypoints=p.waypoints,
+                                 failure_reason=p.failure_reason))
+            trials += rows
+            ok = [r for r in rows if r["solved"]]
+            times = np.array([r["plan_time_s"] for r in ok]) if ok else np.array([np.nan])
+            dev = sum(r["device_time_s"] for r in rows)
+            tot = sum(r["plan_time_s"] for r in rows)
+            lo, hi = wilson(len(ok), len(rows))
+            table.append(dict(scene=scene.name, outliers=outliers, n=len(rows), solved=len(ok), wilson95=(lo, hi),
+                              median_s=float(np.median(times)), p95_s=float(np.percentile(times, 95)),
+                              samples_per_s=sum(r["samples"] for r in rows) / max(dev, 1e-9),
+                              device_fraction=dev / max(tot, 1e-9), cold_start_s=cold_s,
+                              cold_compile_s=cold.compile_time_s))
+            r = table[-1]
+            print(f"{r['scene']:>16} {outliers:4.0%}  solved {r['solved']:3d}/{r['n']:<3d} [{lo:.2f},{hi:.2f}]  "
+                  f"median {r['median_s']:.2f} s  p95 {r['p95_s']:.2f} s  {r['samples_per_s']:.0f} samples/s  "
+                  f"device {r['device_fraction']:.0%}  cold {cold_s:.1f} s (compile {cold.compile_time_s:.1f} s)", flush=True)
+    out = os.path.join(ROOT, "benchmarks", "results", f"bench_planner{('_' + args.tag) if args.tag else ''}.json")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out + ".tmp", "w") as fh:
+        json.dump(dict(device=device, jax=jax.__version__, settings=st.__dict__, summary=table, trials=trials), fh, indent=1)
+    os.replace(out + ".tmp", out)
+    print("wrote", out)
+
+
+if __name__ == "__main__":
+    main()
