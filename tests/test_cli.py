@@ -31,6 +31,7 @@ def vmrrt(capsys):
     (("scene", "/no/such/file.xml"), "does not exist"),
     (("plan", "/no/such/file.xml"), "does not exist"),
     (("frobnicate",), "invalid choice"),
+    (("run", FLAGSHIP, "--direct", "--plan", "p.npz"), "do not give --plan"),
 ])
 def test_bad_input_is_one_line_and_exit_2(vmrrt, args, message):
     r = vmrrt(*args)

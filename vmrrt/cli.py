@@ -83,9 +83,8 @@ def _cmd_scene(args) -> None:
 def _cmd_demo(args) -> None:
     from vmrrt import demo
 
-    summary = demo.main(args.out, seed=args.seed)
-    print(json.dumps(summary, indent=2))
-    print(f"figures and summary.json in {args.out}/")
+    demo.main(args.out, seed=args.seed)
+    print(f"figures, plan.npz and summary.json in {args.out}/")
 
 
 def _cmd_plan(args) -> None:
@@ -106,14 +105,18 @@ def _cmd_plan(args) -> None:
 def _cmd_run(args) -> None:
     import vmrrt
 
-    plan = None
-    if args.plan:
-        plan = vmrrt.Plan.load(args.plan)
+    if args.direct and args.plan:
+        raise ValueError("--direct servos without a plan: do not give --plan with it")
+    plan = vmrrt.Plan.load(args.plan) if args.plan else None
     result = vmrrt.run(args.scene, seed=args.seed, outlier_ratio=args.outliers, noise_px=args.noise,
                        rollouts=args.rollouts, direct=args.direct, plan=plan)
     d = result.as_dict()
-    print(f"{'direct' if args.direct else 'planned'} UVS: success {d['success_rate']:.0%} of {args.rollouts}, "
-          f"median final error {d['final_error_px']:.2f} px, failures {d['failure_reasons']}")
+    if not d["executed"]:
+        print(f"nothing executed: the plan is not solved ({d['failure_reason']})")
+    else:
+        error = "n/a" if d["final_error_px"] is None else f"{d['final_error_px']:.2f} px"
+        print(f"{'direct' if args.direct else 'planned'} UVS: success {d['success_rate']:.0%} of {d['executed']}, "
+              f"median final error {error}, failures {d['failure_reasons'] or 'none'}")
     _emit(d, args.json)
 
 

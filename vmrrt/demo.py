@@ -1,9 +1,10 @@
 """``vmrrt demo``: the flagship scene end to end, written to ``results/demo/``.
 
-Figures: the rendered camera view at start and goal with the delivered (noisy, outlier-laden)
-readings drawn on it, and the image path of direct visual servoing with the true Jacobian
-entering the obstacle's outline. When the planner and servo are installed (``vmrrt.run``),
-direct and planned UVS run side by side on the noisy camera as well.
+The paper's experiment on the flagship scene with 20 % outliers and 0.5 px noise: direct UVS
+and planned UVS side by side. Figures: ``flagship.png`` (start and goal views with the delivered
+readings, the true-Jacobian direct servo's image path entering the obstacle's outline) and
+``direct_vs_planned.png`` (image trajectories of both, the camera view at the start, when the
+direct servo loses the target, and at both ends); ``summary.json`` and a one-screen table.
 """
 
 from __future__ import annotations
@@ -66,10 +67,66 @@ def flagship_figure(scene, out_dir, noise_px=0.5, outlier_ratio=0.2, seed=0) -> 
     }
 
 
+def paper_experiment(scene, out_dir, *, noise_px=0.5, outlier_ratio=0.2, seed=0) -> dict:
+    """Direct and planned UVS side by side on the noisy, outlier-laden camera (one rollout each)."""
+    import vmrrt
+    from vmrrt.run import run as run_uvs
+
+    plan = vmrrt.plan(scene, seed=seed, outlier_ratio=outlier_ratio, noise_px=noise_px)
+    plan.save(os.path.join(out_dir, "plan.npz"))
+    kw = dict(seed=seed, outlier_ratio=outlier_ratio, noise_px=noise_px, rollouts=1)
+    direct = run_uvs(scene, direct=True, **kw)
+    planned = run_uvs(scene, plan=plan, **kw) if plan.as_dict()["solved"] else None
+    c = _C(scene)
+    nt = scene.spec.ntarget
+    goal_s = c.features(scene.goal_q)[:nt].ravel()
+    start_y = c.features(scene.start_q).ravel()
+    dt = direct.trajectories
+    lost = int(dt.first_occluded[0]) if dt.first_occluded[0] >= 0 else int(dt.first_lost[0])
+    lost = max(lost, 0)
+    d_end = int(direct.grades.steps[0])
+
+    fig, ax = plt.subplots(2, 3, figsize=(15, 8.4))
+    plots.draw_paths(ax[0, 0], scene.spec, {"direct UVS, executed": dt.s_true[0, : d_end + 1]}, start_y, goal_s,
+                     obstacle_y=c.features(dt.q[0, lost]).ravel(),
+                     title=f"direct UVS: {direct.as_dict()['failure_reasons'] or 'success'}")
+    if planned is not None:
+        pt = planned.trajectories
+        p_end = int(planned.grades.steps[0])
+        plots.draw_paths(ax[0, 1], scene.spec, {"planned (image waypoints)": np.asarray(plan.s),
+                                                "planned UVS, executed": pt.s_true[0, : p_end + 1]},
+                         start_y, goal_s, title=f"planned UVS: {planned.as_dict()['failure_reasons'] or 'success'}")
+        end_q = pt.q[0, p_end]
+    else:
+        ax[0, 1].set_title(f"no plan: {plan.as_dict()['failure_reason']}", fontsize=8)
+        end_q = scene.start_q
+    plots.draw_image(ax[0, 2], scene.spec, start_y, image=camera_view(scene, scene.start_q), title="camera at the start")
+    plots.draw_image(ax[1, 0], scene.spec, c.features(dt.q[0, lost]).ravel(), image=camera_view(scene, dt.q[0, lost]),
+                     title=f"direct UVS loses the target (step {lost})")
+    plots.draw_image(ax[1, 1], scene.spec, c.features(dt.q[0, d_end]).ravel(), image=camera_view(scene, dt.q[0, d_end]),
+                     title=f"direct UVS at its end (step {d_end})")
+    plots.draw_image(ax[1, 2], scene.spec, c.features(end_q).ravel(), image=camera_view(scene, end_q),
+                     title="planned UVS at its end")
+    plots.save(fig, os.path.join(out_dir, "direct_vs_planned.png"))
+    rows = {"direct": direct.as_dict(), "planned": planned.as_dict() if planned is not None else plan.as_dict()}
+    return rows
+
+
+def _table(rows: dict) -> str:
+    keys = ("solved", "plan_time_s", "waypoints", "measurements", "outliers_detected", "success_rate",
+            "final_error_px", "min_true_occlusion_margin_px", "min_true_fov_margin_px", "failure_reasons")
+    fmt = lambda v: f"{v:.2f}" if isinstance(v, float) else str(v)
+    lines = [f"{'':32s}" + "".join(f"{name:>16s}" for name in rows)]
+    lines += [f"{k:32s}" + "".join(f"{fmt(r.get(k)):>16s}" for r in rows.values()) for k in keys]
+    return "\n".join(lines)
+
+
 def main(out_dir="results/demo", seed=0) -> dict:
     os.makedirs(out_dir, exist_ok=True)
     scene = load_scene(FLAGSHIP)
     summary = {"world": flagship_figure(scene, out_dir, seed=seed)}
+    summary["uvs"] = paper_experiment(scene, out_dir, seed=seed)
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
+    print(_table(summary["uvs"]))
     return summary
