@@ -1,6 +1,6 @@
 <!-- Flagship scene (vmrrt.scenegen.Layout() defaults): the WAM's forearm camera must bring a flat
      4-point target from the start image to the goal image. J1 swings the camera sideways while J3
-     turns it back; the thin box hanging 0.3 m in front of the camera crosses the target in the image,
+     turns it back; the small box (4.5 cm) hanging 0.3 m in front of the camera crosses the target in the image,
      so direct visual servoing from start to goal loses target points behind it, while a path that
      rises first keeps the target in clear view (tests/test_scenes.py checks both). -->
 <mujoco model="wam_occlusion">
@@ -20,15 +20,15 @@
       <geom class="marker" pos="-0.005 0.06 -0.08" material="marker_mat"/>
     </body>
     <body name="obstacle" pos="0.90054 0.00000 0.78100">
-      <geom name="obstacle_box" type="box" size="0.01500 0.03000 0.03000" material="obstacle_mat" class="env"/>
-      <site name="obstacle_0" pos="-0.01500 -0.03000 -0.03000"/>
-      <site name="obstacle_1" pos="0.01500 -0.03000 -0.03000"/>
-      <site name="obstacle_2" pos="-0.01500 0.03000 -0.03000"/>
-      <site name="obstacle_3" pos="0.01500 0.03000 -0.03000"/>
-      <site name="obstacle_4" pos="-0.01500 -0.03000 0.03000"/>
-      <site name="obstacle_5" pos="0.01500 -0.03000 0.03000"/>
-      <site name="obstacle_6" pos="-0.01500 0.03000 0.03000"/>
-      <site name="obstacle_7" pos="0.01500 0.03000 0.03000"/>
+      <geom name="obstacle_box" type="box" size="0.01125 0.02250 0.02250" material="obstacle_mat" class="env"/>
+      <site name="obstacle_0" pos="-0.01125 -0.02250 -0.02250"/>
+      <site name="obstacle_1" pos="0.01125 -0.02250 -0.02250"/>
+      <site name="obstacle_2" pos="-0.01125 0.02250 -0.02250"/>
+      <site name="obstacle_3" pos="0.01125 0.02250 -0.02250"/>
+      <site name="obstacle_4" pos="-0.01125 -0.02250 0.02250"/>
+      <site name="obstacle_5" pos="0.01125 -0.02250 0.02250"/>
+      <site name="obstacle_6" pos="-0.01125 0.02250 0.02250"/>
+      <site name="obstacle_7" pos="0.01125 0.02250 0.02250"/>
     </body>
   </worldbody>
   <keyframe>

@@ -42,7 +42,7 @@ class Layout:
     target_yaw: float = 0.0
     obstacle_along: float = 0.32  # obstacle centre on the middle camera's line of sight to the target (fraction)
     obstacle_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    obstacle_half: tuple[float, float, float] = (0.015, 0.03, 0.03)
+    obstacle_half: tuple[float, float, float] = (0.01125, 0.0225, 0.0225)
     camera: tuple[float, float] = (0.95, 0.25)
     swing: float = 0.4
     counter: float = 0.75         # J3 turns by -counter * swing against J1
@@ -263,7 +263,7 @@ def random_layout(rng: np.random.Generator) -> Layout:
     u = rng.uniform
     return Layout(target_pos=(1.55 + u(-0.05, 0.05), u(-0.05, 0.05), 0.62 + u(-0.04, 0.04)), target_yaw=u(-0.1, 0.1),
                   obstacle_along=u(0.26, 0.32), obstacle_offset=(0.0, u(-0.005, 0.005), u(-0.005, 0.005)),
-                  obstacle_half=(u(0.012, 0.018), u(0.025, 0.033), u(0.025, 0.035)),
+                  obstacle_half=(u(0.009, 0.0135), u(0.019, 0.025), u(0.019, 0.026)),
                   camera=(u(0.92, 0.98), u(0.22, 0.28)), swing=u(0.37, 0.42), counter=u(0.68, 0.8))
 
 
