@@ -16,12 +16,13 @@ import pytest
 import vmrrt
 from vmrrt.memory import Memory
 from vmrrt.planner import Plan, PlannerSettings, birrt, define, plan_with
+from vmrrt.planner.smooth import path_length, smooth
 from vmrrt.types import Spec
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")
 BLOCKED = os.path.join(ROOT, "scenes", "wam_blocked.xml")
-PLANNING_MODULES = ("settings", "tree", "birrt", "problem", "shortcut", "plan", "__init__")
+PLANNING_MODULES = ("settings", "tree", "birrt", "problem", "shortcut", "smooth", "plan", "__init__")
 FORBIDDEN = ("mujoco", "vmrrt.world", "vmrrt.scene", "vmrrt.scenegen", "vmrrt._mjx")
 SHORT = PlannerSettings(max_rounds=12)  # a round budget: reproducible, cheap
 
@@ -235,3 +236,31 @@ def test_plans_against_a_pinhole_observer_without_mujoco(pinhole):
     np.testing.assert_allclose(p.q[-1], problem.goal_q)
     truth = np.asarray(pinhole_observer(jax.random.key(9), jnp.asarray(p.q)))
     assert np.all(np.abs(truth[:, 0::2] - 320) < 320) and np.all(np.abs(truth[:, 1::2] - 240) < 240)
+
+
+def test_smoothing_shortens_and_keeps_every_margin(pinhole):
+    problem, st = pinhole
+    rough = _plan(problem, settings=st.replace(smooth=False), seed=0)
+    smooth_plan = _plan(problem, settings=st, seed=0)
+    assert rough.solved and smooth_plan.solved
+    np.testing.assert_array_equal(rough.trees["start"]["q"], smooth_plan.trees["start"]["q"])  # same search
+    assert path_length(smooth_plan.q) <= path_length(rough.q)
+    assert np.all(smooth_plan.edge_fov_margin >= st.margin_px)
+    # a zig-zag through free space comes out shorter, its ends fixed, every edge passing the check
+    J = np.asarray(jax.vmap(jax.jacfwd(lambda q: pinhole_observer(jax.random.key(0), q[None])[0]))(
+        jnp.asarray(rough.q[:1])))[0]
+    t = np.linspace(0.0, 1.0, 7)[:, None]
+    q = (problem.start_q * (1 - t) + 0.6 * problem.start_q * t).astype(np.float32)
+    q[1:-1:2, 1] += 0.04
+    y = np.asarray(pinhole_observer(jax.random.key(0), jnp.asarray(q)))
+    Js = np.broadcast_to(J, (len(q),) + J.shape).copy()
+    out = smooth(problem.spec, q, y, Js, st)
+    assert out is not None, "a free zig-zag should smooth"
+    qs, ys, chk = out
+    np.testing.assert_array_equal(qs[[0, -1]], q[[0, -1]])
+    assert path_length(qs) < path_length(q) and np.all(chk["valid"])
+    assert np.all(np.linalg.norm(qs - q, axis=1) <= st.smooth_radius + 1e-6)
+    # a path whose edges fail the check is never "smoothed" into one that is claimed valid
+    far = y.copy()
+    far[:, 0::2] += 700.0  # every target point outside the image
+    assert smooth(problem.spec, q, far, Js, st) is None

@@ -41,6 +41,7 @@ from vmrrt.memory import Memory, knn
 from vmrrt.planner.plan import Plan
 from vmrrt.planner.settings import PlannerSettings
 from vmrrt.planner.shortcut import shortcut
+from vmrrt.planner.smooth import smooth
 from vmrrt.planner.tree import GOAL_ROW, START_ROW, Tree, TreeFull
 from vmrrt.types import Reason, Spec
 from vmrrt import validity
@@ -65,6 +66,26 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
     """The per-round device function for one spec and static settings (see module docstring)."""
     ns = spec.ns
     est_kw = dict(estimator=estimator, n_subsets=n_subsets, n_iter=n_iter)
+
+    def delivered_view(y):
+        """Readings as a camera would deliver them: points outside the image missing; (N, ny)."""
+        w_img, h_img = spec.image_size
+        pp = y.reshape(y.shape[0], spec.npts, 2)
+        inside = (pp[..., 0] >= 0) & (pp[..., 0] <= w_img) & (pp[..., 1] >= 0) & (pp[..., 1] <= h_img)
+        return jnp.where(inside[..., None], pp, jnp.nan).reshape(y.shape)
+
+    def predicted(d, q_from, y_from, J_from):
+        """Where a data point has no data, its readings and Jacobian predicted from the tree node it grows from.
+
+        The local model ``y = y_from + J_from (q - q_from)`` of the node is the best knowledge of the
+        unexplored configuration: the edge check then predicts with that node's model alone, and a
+        predicted-free end is where the host explores next.
+        """
+        nodata = d["status"] == NODATA
+        y = delivered_view(y_from + jnp.einsum("bij,bj->bi", J_from, d["q"] - q_from))
+        d = dict(d, y=jnp.where(nodata[:, None], y, d["y"]), J=jnp.where(nodata[:, None, None], J_from, d["J"]))
+        d["pred_known"] = jnp.where(nodata, jnp.all(jnp.isfinite(y[:, :ns]), axis=1), d["pred_known"])
+        return d
 
     def datapoint(key, memory, q, p):
         """Nearest memory sample within match_radius, labelled by the robust fit of its neighbours; (N, nq) queries.
@@ -105,12 +126,7 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         rr = jnp.maximum(row, 0)
         use = row >= 0
         node_q = jnp.where(use[:, None], memory.q[rr], q)
-        # where no data: the prediction, as a camera would deliver it (points outside the image missing)
-        w_img, h_img = spec.image_size
-        pp = est["y_pred"].reshape(-1, npts, 2)
-        inside = (pp[..., 0] >= 0) & (pp[..., 0] <= w_img) & (pp[..., 1] >= 0) & (pp[..., 1] <= h_img)
-        pred = jnp.where(inside[..., None], pp, jnp.nan).reshape(est["y_pred"].shape)
-        node_y = jnp.where(use[:, None], memory.y[rr], pred)
+        node_y = jnp.where(use[:, None], memory.y[rr], delivered_view(est["y_pred"]))  # no data: the fit's prediction
         pred_known = jnp.all(ok_pt[:, : spec.ntarget], axis=1)
         return dict(row=row, orig=jnp.where(matched, r0, -1), q=node_q, y=node_y, J=est["J"],
                     status=status.astype(jnp.int32), pred_known=pred_known, labelled=labelled)
@@ -184,7 +200,7 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         frac = jnp.minimum(1.0, i[None] * p["step"] / jnp.maximum(Dn, 1e-9)[:, None])
         qc = qb[:, None] + frac[..., None] * D[:, None]
         dp = datapoint(k_new, memory, jnp.concatenate([q_new, qc.reshape(B * C, spec.nq)]), p)
-        new = {n: v[:B] for n, v in dp.items()}
+        new = predicted({n: v[:B] for n, v in dp.items()}, qa, ya, Ja)
         ch = {n: v[B:].reshape((B, C) + v.shape[1:]) for n, v in dp.items()}
         for n in ch:  # a step that reaches the extension end is that very data point
             ch[n] = jnp.where(reached.reshape((B, C) + (1,) * (ch[n].ndim - 2)), new[n][:, None], ch[n])
@@ -192,6 +208,9 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         prev_y = jnp.concatenate([yb[:, None], ch["y"][:, :-1]], axis=1)
         prev_J = jnp.concatenate([Jb[:, None], ch["J"][:, :-1]], axis=1)
         flat = lambda a: a.reshape((B * C,) + a.shape[2:])  # noqa: E731
+        unflat = lambda a: a.reshape((B, C) + a.shape[1:])  # noqa: E731
+        ch = {n: unflat(v) for n, v in predicted({n: flat(v) for n, v in ch.items()}, flat(prev_q), flat(prev_y),
+                                                  flat(prev_J)).items()}
         cat = lambda a, b: jnp.concatenate([a, flat(b)])  # noqa: E731
         cat3 = lambda a, b, c: jnp.concatenate([a, flat(b), c])  # noqa: E731
         # ... and the direct edge from the new data point to the other tree's nearest node
@@ -375,7 +394,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
             _count_label(label, stats, new, i, None)
             if status == NODATA:
                 _request(requests, w, out["q_new"][i], new["pred_known"][i], out["ext_valid"][i])
-                reasons["NODATA"] += 1
+                reasons[_nodata_reason(new["pred_known"][i], out["ext_valid"][i], out["ext_reasons"][i])] += 1
                 continue
             if status == DROPPED:
                 reasons["OUTLIER"] += 1
@@ -471,6 +490,15 @@ def _count_label(label, stats, d, i, c):
         label[orig] = 1
 
 
+def _nodata_reason(pred_known, pred_valid, pred_reasons) -> str:
+    """Why an extension end without data was (not) explored, for the failure statistics."""
+    if not bool(pred_known):
+        return "NODATA (no prediction)"
+    if bool(pred_valid):
+        return "NODATA (explored)"
+    return f"predicted {Reason.describe(int(pred_reasons))}"
+
+
 def _request(requests, tree, q, pred_known, pred_valid, blind=False):
     """Queues exploration at q: predicted free (priority), or no prediction possible (blind)."""
     if bool(pred_known):
@@ -539,6 +567,9 @@ def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q,
         raw = len(q)
         keep, chk = shortcut(spec, q, y, J, st)
         q, y, J = q[keep], y[keep], J[keep]
+        smoothed = smooth(spec, q, y, J, st) if st.smooth else None
+        if smoothed is not None:
+            q, y, chk = smoothed
         fov, occ = chk["fov_margin"].astype(np.float32), chk["occlusion_margin"].astype(np.float32)
     label = r["label"]
     stats = r["stats"]

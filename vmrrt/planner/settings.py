@@ -75,8 +75,13 @@ class PlannerSettings:
     Post-processing:
       shortcut:         shortcut the path over checked edges (one batched call)
       shortcut_max:     longest shortcut edge, rad (linear predictions hold over short edges)
-      smooth:           optax smoothing of the waypoints (length + margin barrier)
-      smooth_steps:     optimiser steps
+      smooth:           optax smoothing of the waypoints (``vmrrt.planner.smooth``: squared length plus
+                        a barrier on the predicted margins; kept only when every edge passes its check)
+      smooth_steps:     optimiser (Adam) steps (static)
+      smooth_lr:        Adam learning rate, rad
+      smooth_radius:    largest move of a waypoint, rad (its local linear model must still hold)
+      smooth_buffer:    the barrier acts within this many px (and 1 x margin_rad) above the safety margins
+      smooth_weight:    weight of the barrier against the squared length, rad^2
     """
 
     batch: int = 16
@@ -123,18 +128,22 @@ class PlannerSettings:
 
     shortcut: bool = True
     shortcut_max: float = 0.3
-    smooth: bool = False
-    smooth_steps: int = 50
+    smooth: bool = True
+    smooth_steps: int = 100
+    smooth_lr: float = 0.004
+    smooth_radius: float = 0.05
+    smooth_buffer: float = 5.0
+    smooth_weight: float = 0.01
 
     def __post_init__(self):
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"unknown estimator {self.estimator!r}; expected one of {ESTIMATORS}")
         for name in ("batch", "connect_steps", "n_subsets", "explore_per_round", "prefill_centres",
-                     "teach_readings", "memory_capacity", "tree_capacity", "max_rounds"):
+                     "teach_readings", "memory_capacity", "tree_capacity", "max_rounds", "smooth_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"settings.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("step", "sample_radius", "match_radius", "fit_radius", "replace_radius", "explore_delta",
-                     "outlier_threshold", "max_cond", "shortcut_max"):
+                     "outlier_threshold", "max_cond", "shortcut_max", "smooth_lr", "smooth_buffer"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"settings.{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 <= self.goal_bias <= 1.0:
@@ -143,6 +152,8 @@ class PlannerSettings:
             raise ValueError(f"settings.L must be >= 2 (points per edge), got {self.L}")
         if self.margin_px < 0 or self.margin_rad < 0 or self.min_singular < 0:
             raise ValueError("settings.margin_px, margin_rad and min_singular must be >= 0")
+        if self.smooth_radius < 0 or self.smooth_weight < 0:
+            raise ValueError("settings.smooth_radius and smooth_weight must be >= 0")
         if self.k < 2:
             raise ValueError(f"settings.k must be >= nq + 1, got {self.k}")
 
