@@ -53,7 +53,8 @@ _STATS: collections.Counter = collections.Counter()  # kernel traces (tests read
 
 def _params(st: PlannerSettings) -> dict:
     """The traced numbers of the round kernel (changing them never recompiles)."""
-    names = ("step", "connect_radius", "keep_target_bias", "goal_bias", "other_tree_bias", "local_bias", "local_sigma", "sample_radius", "match_radius", "image_weight", "fit_radius", "replace_radius",
+    names = ("step", "connect_radius", "keep_target_bias", "goal_bias", "other_tree_bias", "local_bias", "local_sigma",
+             "image_bias", "image_spread", "sample_radius", "match_radius", "image_weight", "fit_radius", "replace_radius",
              "outlier_threshold", "outlier_min_px", "max_cond", "margin_px", "margin_rad", "min_singular")
     return {n: np.float32(getattr(st, n)) for n in names}
 
@@ -140,6 +141,39 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         d2 = jnp.where(jnp.arange(tq.shape[0])[None] < tn, d2, jnp.inf)
         return jnp.argmin(d2, axis=1).astype(jnp.int32)
 
+    def image_chart(y):
+        """Image coordinates of readings (..., ny): target centroid (u, v) and target minus obstacle centroid
+        (NaN where no obstacle point is delivered): (..., 4), px."""
+        pts = y.reshape(y.shape[:-1] + (spec.npts, 2))
+        c = jnp.mean(pts[..., : spec.ntarget, :], axis=-2)
+        o = pts[..., spec.ntarget:, :]
+        seen = jnp.all(jnp.isfinite(o), axis=-1, keepdims=True)
+        oc = jnp.sum(jnp.where(seen, o, 0.0), axis=-2) / jnp.maximum(jnp.sum(seen, axis=-2), 1)
+        rel = jnp.where(jnp.any(seen, axis=-2), c - oc, jnp.nan)
+        return jnp.concatenate([c, rel], axis=-1)
+
+    def nearest_image(ty, tn, img):
+        """Nearest filled node of one tree to each image-chart sample (B, 4)."""
+        d = image_chart(ty)[None] - img[:, None]  # (B, N, 4)
+        d2 = jnp.sum(jnp.where(jnp.isfinite(d), d, 1e4) ** 2, axis=-1)
+        d2 = jnp.where(jnp.arange(ty.shape[0])[None] < tn, d2, jnp.inf)
+        return jnp.argmin(d2, axis=1).astype(jnp.int32)
+
+    def image_step(y, J, img):
+        """Joint direction that moves the node's image chart towards ``img``: the damped least-squares
+        solution of ``[J_c; J_c - J_o] dq = img - chart(y)`` (J_c, J_o: mean target / delivered obstacle rows)."""
+        Jp = J.reshape(spec.npts, 2, spec.nq)
+        Jc = jnp.mean(Jp[: spec.ntarget], axis=0)
+        seen = jnp.all(jnp.isfinite(y.reshape(spec.npts, 2)[spec.ntarget:]), axis=-1)[:, None, None]
+        Jo = jnp.sum(jnp.where(seen, Jp[spec.ntarget:], 0.0), axis=0) / jnp.maximum(jnp.sum(seen), 1)
+        A = jnp.concatenate([Jc, Jc - Jo])  # (4, nq)
+        e = img - image_chart(y)
+        has_rel = jnp.isfinite(e[2])
+        A = jnp.where(has_rel, A, A.at[2:].set(0.0))
+        e = jnp.where(jnp.isfinite(e), e, 0.0)
+        lam = 1e-3 * jnp.trace(A @ A.T) + 1e-9
+        return A.T @ jnp.linalg.solve(A @ A.T + lam * jnp.eye(4), e)
+
     def edges(qa, ya, Ja, qb, yb, Jb, p):
         if hasattr(validity, "Thresholds"):  # check_edge(spec, ..., th, L, singular)
             th = validity.Thresholds(p["margin_px"], p["margin_rad"], p["min_singular"], jnp.int32(3))
@@ -148,10 +182,10 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
             f = lambda *a: check_edge(spec, *a, p["margin_px"], p["margin_rad"], p["min_singular"], L, True)  # noqa: E731
         return jax.vmap(f)(qa, ya, Ja, qb, yb, Jb)
 
-    def run(memory, tq, ty, tJ, tn, key, box_lo, box_hi, roots, slot_q, slot_forced, slot_which, p):
+    def run(memory, free_rows, tq, ty, tJ, tn, key, box_lo, box_hi, roots, slot_q, slot_forced, slot_which, p):
         _STATS["round_traces"] += 1
         B = batch
-        k_rand, k_bias, k_new, k_keep = jax.random.split(key, 4)
+        k_rand, k_bias, k_new, k_keep, k_img = jax.random.split(key, 5)
         other = 1 - slot_which
         k_u, k_pick, k_local = jax.random.split(k_rand, 3)
         q_rand = jax.random.uniform(k_u, (B, spec.nq), minval=box_lo, maxval=box_hi)
@@ -167,8 +201,11 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         q_rand = jnp.where((u < c2)[:, None], other_node, q_rand)
         q_rand = jnp.where((u < c1)[:, None], roots[other], q_rand)
         q_rand = jnp.where(slot_forced[:, None], slot_q, q_rand)
-        # 1. the random configuration's data point (direction only; no fit needed)
-        nb = knn(memory, q_rand, 1, p["sample_radius"])
+        c4 = c3 + p["image_bias"]
+        image = (u >= c3) & (u < c4) & ~slot_forced  # image-space samples (steered through the Jacobian)
+        # 1. the random configuration's data point (direction only; no fit needed): the nearest memory
+        # sample whose own reading looks free, so that growth heads for where the camera saw free space
+        nb = knn(memory.replace(valid=memory.valid & free_rows), q_rand, 1, p["sample_radius"])
         has = nb.mask[:, 0]
         r = jnp.maximum(nb.idx[:, 0], 0)
         q_dir = jnp.where((has & ~slot_forced)[:, None], memory.q[r], q_rand)
@@ -187,6 +224,17 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         d_len = jnp.linalg.norm(d, axis=1, keepdims=True)
         proj = proj * d_len / jnp.maximum(jnp.linalg.norm(proj, axis=1, keepdims=True), 1e-9)
         d = jnp.where((keep & ~slot_forced)[:, None], proj, d)
+        # image-space samples: a random image of the target (centroid anywhere in the image, the
+        # obstacle anywhere around it) from the tree node nearest to it in that image chart
+        k_img_c, k_img_r = jax.random.split(k_img)
+        w_img, h_img = spec.image_size
+        size = jnp.array([w_img, h_img], jnp.float32)
+        img = jnp.concatenate([jax.random.uniform(k_img_c, (B, 2)) * size,
+                               (jax.random.uniform(k_img_r, (B, 2)) - 0.5) * size * p["image_spread"]], axis=1)
+        inear = jnp.where(slot_which == 0, nearest_image(ty[0], tn[0], img), nearest_image(ty[1], tn[1], img))
+        near = jnp.where(image, inear, near)
+        qa, ya, Ja = tq[slot_which, near], ty[slot_which, near], tJ[slot_which, near]
+        d = jnp.where(image[:, None], jax.vmap(image_step)(ya, Ja, img), d)
         dist = jnp.linalg.norm(d, axis=1)
         q_new = qa + d * jnp.minimum(1.0, p["step"] / jnp.maximum(dist, 1e-9))[:, None]
         # 3. the connect chain of the other tree towards the extension end (fits for both in one batch)
@@ -313,6 +361,8 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                       capacity=cap, nq=spec.nq, ny=spec.ny)
 
     dmem = device_memory()
+    free = np.zeros(cap, bool)  # memory rows whose own reading is a free point (sampling targets)
+    _mark_free(spec, st, mq, my, free, 0, count)
     key, k_init = jax.random.split(key)
     # roots: start (taught reading) and goal (taught target, obstacle predicted by the robust fit)
     ends_q = np.stack([start_q, goal_q])
@@ -333,7 +383,12 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
         med[seen.sum(0) * 2 <= len(o)] = np.nan
         goal_o = med.reshape(-1)
     goal_y = np.concatenate([goal_s, goal_o]).astype(np.float32)
+    # the roots' obstacle points: the robust fit of all readings around the keyframe where the point
+    # is seen there (a median of 5 taught readings is wrong when 3 of them are corrupted)
+    fit_o = y_pred[:, spec.ns:]
     ends_y = np.stack([start_y, goal_y])
+    ends_y[:, spec.ns:] = np.where(np.isfinite(ends_y[:, spec.ns:]) & np.isfinite(fit_o), fit_o, ends_y[:, spec.ns:])
+    start_y = ends_y[0]
     pv = check_points(spec, ends_q, ends_y, J=J_ends, margin_px=st.margin_px, margin_rad=st.margin_rad,
                       min_singular=st.min_singular)
     for i, name in enumerate(("start", "goal")):
@@ -376,7 +431,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
         ty = np.stack([t.y for t in trees])
         tJ = np.stack([t.J for t in trees])
         tn = np.array([t.n for t in trees], np.int32)
-        args = (dmem, tq, ty, tJ, tn, k_round, box_lo.astype(np.float32), box_hi.astype(np.float32), roots,
+        args = (dmem, free, tq, ty, tJ, tn, k_round, box_lo.astype(np.float32), box_hi.astype(np.float32), roots,
                 slot_q, slot_forced, slot_which, params)
         fn, c = _compiled(spec, st, args)
         compile_s += c
@@ -453,6 +508,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 if ey.shape[1] != spec.ny:
                     raise ValueError(f"observer returned readings of width {ey.shape[1]}, the spec says ny={spec.ny}")
                 mq[count:count + n], my[count:count + n], mv[count:count + n] = eq, ey, np.all(np.isfinite(eq), 1)
+                _mark_free(spec, st, mq, my, free, count, count + n)
                 count += n
                 stats["measurements"] += n
                 stats["exploratory_motions"] += n
@@ -473,6 +529,19 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
         rounds=rounds, samples=samples, compile_s=compile_s, device_s=device_s, explore_s=explore_s, total_s=total_s,
         memory=(mq[:count].copy(), my[:count].copy()), label=label[:count].copy(),
     )
+
+
+FREE_CHUNK = 256  # memory rows per check_points call (fixed: one compilation)
+
+
+def _mark_free(spec: Spec, st: PlannerSettings, mq, my, free, lo: int, hi: int):
+    """Sets ``free[lo:hi]``: the memory rows whose own reading passes the point check (no Jacobian)."""
+    for c in range(lo, hi, FREE_CHUNK):
+        n = min(FREE_CHUNK, hi - c)
+        rows = np.concatenate([np.arange(c, c + n), np.full(FREE_CHUNK - n, c)])
+        pv = check_points(spec, mq[rows], my[rows], margin_px=st.margin_px, margin_rad=st.margin_rad,
+                          min_singular=st.min_singular)
+        free[c:c + n] = np.asarray(pv.valid)[:n]
 
 
 def _count_label(label, stats, d, i, c):

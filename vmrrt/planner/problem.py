@@ -52,41 +52,79 @@ class Problem:
     exploratory_motions: int
 
 
-def teach(key: jax.Array, observer: Observer, q, n: int = 5, pad_to: int | None = None
-          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Readings at each configuration taken ``n`` times and their median.
+def teach(key: jax.Array, observer: Observer, q, n: int = 5, pad_to: int | None = None, agree_px: float = 3.0,
+          max_repeats: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Readings at each configuration taken ``n`` times and their median, re-taken where they disagree.
+
+    A point's taught reading is the median of its readings that lie within ``agree_px`` of their
+    per-coordinate median; when fewer than a majority of the ``n`` readings agree (outliers have
+    corrupted the median), ``n`` more readings are taken there, up to ``max_repeats`` times in all.
 
     Args:
-      key:      PRNG key passed to the observer
-      observer: ``(key, q (B, nq)) -> y (B, ny)``
-      q:        configurations to teach, rad                          (m, nq)
-      n:        readings per configuration
-      pad_to:   call the observer with this many rows (extra rows repeat the last
-                configuration and are discarded), so a jitted camera sees one batch size
+      key:         PRNG key passed to the observer
+      observer:    ``(key, q (B, nq)) -> y (B, ny)``
+      q:           configurations to teach, rad                          (m, nq)
+      n:           readings per configuration and repeat
+      pad_to:      call the observer with this many rows (extra rows repeat the last
+                   configuration and are discarded), so a jitted camera sees one batch size
+      agree_px:    readings of a point within this distance of its median agree, px
+      max_repeats: rounds of ``n`` readings at most
 
     Returns:
-      median reading per configuration (NaN pair where most readings miss the point) (m, ny),
-      the raw configurations (m * n, nq) and readings (m * n, ny).
+      taught reading per configuration (NaN pair where most readings miss the point) (m, ny),
+      the raw configurations (m * n * repeats, nq) and readings (same rows, ny).
     """
     q = np.asarray(q, np.float32)
-    reps = np.repeat(q, n, axis=0)
-    call = reps if pad_to is None or pad_to <= len(reps) else np.concatenate([reps, np.repeat(reps[-1:], pad_to - len(reps), 0)])
-    y = np.asarray(observer(key, jnp.asarray(call)), np.float32)[: len(reps)]
-    m, ny = q.shape[0], y.shape[1]
-    Y = y.reshape(m, n, ny // 2, 2)
-    seen = np.all(np.isfinite(Y), axis=-1)  # (m, n, npts)
-    with np.errstate(all="ignore"):
-        import warnings
+    m = q.shape[0]
+    qs, ys, todo = [], [], np.arange(m)
+    per = [[] for _ in range(m)]  # readings per configuration
+    for r, kr in enumerate(jax.random.split(key, max_repeats)):
+        reps = np.repeat(q[todo], n, axis=0)
+        call = reps if pad_to is None or pad_to <= len(reps) else np.concatenate([reps, np.repeat(reps[-1:], pad_to - len(reps), 0)])
+        y = np.asarray(observer(kr, jnp.asarray(call)), np.float32)[: len(reps)]
+        qs.append(reps)
+        ys.append(y)
+        for j, i in enumerate(todo):
+            per[i].append(y[j * n:(j + 1) * n])
+        taught, agreed = zip(*(_consensus(np.concatenate(per[i]), n, agree_px) for i in range(m)))
+        todo = np.array([i for i in range(m) if not agreed[i]], np.int64)
+        if len(todo) == 0:
+            break
+    return np.stack(taught).astype(np.float32), np.concatenate(qs), np.concatenate(ys)
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(np.where(seen[..., None], Y, np.nan), axis=1)  # (m, npts, 2)
-    med[seen.sum(1) * 2 <= n] = np.nan
-    return med.reshape(m, ny).astype(np.float32), reps, y
+
+def _consensus(y: np.ndarray, n: int, agree_px: float) -> tuple[np.ndarray, bool]:
+    """Per point, the median of the largest group of agreeing readings (NaN where most readings miss it),
+    and whether every seen point has a group of more than ``n / 2`` readings. ``y``: (r, ny).
+
+    A reading's group: the readings of the point within ``agree_px`` of it. Corrupted readings
+    scatter, so they rarely agree with each other; the median of five is wrong once three of them
+    are corrupted, the largest group is not.
+    """
+    r, ny = y.shape
+    Y = y.reshape(r, ny // 2, 2).transpose(1, 0, 2)  # (npts, r, 2)
+    seen = np.all(np.isfinite(Y), axis=-1)  # (npts, r)
+    with np.errstate(invalid="ignore"):
+        close = np.linalg.norm(Y[:, :, None] - Y[:, None, :], axis=-1) <= agree_px  # (npts, r, r), False for NaN
+    support = close.sum(-1)
+    best = np.argmax(support, axis=1)
+    group = close[np.arange(len(Y)), best]  # (npts, r)
+    out = np.full((len(Y), 2), np.nan)
+    ok = True
+    for i in range(len(Y)):
+        if seen[i].sum() * 2 <= r:
+            continue  # most readings miss the point: not delivered there
+        out[i] = np.median(Y[i][group[i]], axis=0)
+        ok &= bool(group[i].sum() * 2 > n)
+    return out.reshape(ny), ok
+
+
+NEAR_STD = 0.04  # rad; std of the prefill centres placed around the roots
 
 
 def prefill_centres(key: jax.Array, start_q, goal_q, n: int, spread: float, limits) -> np.ndarray:
-    """Start, goal, 8 centres close around them, the rest about the start-goal segment (Gaussian, std ``spread``): (n, nq)."""
+    """Start, goal, 8 centres close around them (std ``NEAR_STD``), the rest about the start-goal segment
+    (Gaussian, std ``spread``): (n, nq)."""
     start_q, goal_q = np.asarray(start_q, np.float32), np.asarray(goal_q, np.float32)
     k_t, k_n = jax.random.split(key)
     m = max(n - 2, 0)
@@ -95,11 +133,11 @@ def prefill_centres(key: jax.Array, start_q, goal_q, n: int, spread: float, limi
     c = start_q + t * (goal_q - start_q) + noise
     lo, hi = limits
     c = np.clip(c, lo, hi)
-    # the first centres sit close around start and goal (std spread / 5): the roots' Jacobians need
+    # the first centres sit close around start and goal: the roots' Jacobians need
     # neighbours beyond one exploration's 2 readings per joint to be robust to outliers
     near = min(m, 8)
     ends = np.where((np.arange(near) % 2 == 0)[:, None], start_q, goal_q)
-    c[:near] = np.clip(ends + noise[:near] / 5.0, lo, hi)
+    c[:near] = np.clip(ends + noise[:near] * (NEAR_STD / max(spread, 1e-9)), lo, hi)
     return np.concatenate([start_q[None], goal_q[None], c])[:n].astype(np.float32)
 
 

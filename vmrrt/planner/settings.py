@@ -28,7 +28,12 @@ class PlannerSettings:
       local_bias:       probability that a sample is a random node of its own tree plus a Gaussian
                         step of std ``local_sigma`` (rad): the free space of an eye-in-hand camera
                         that must keep its target in view is a thin sheet of joint space, so most
-                        uniform samples lead out of it; the rest are uniform in the sampling box
+                        uniform samples lead out of it
+      image_bias:       probability that a sample is an image: the target's centroid uniform in the
+                        image, the target-minus-obstacle centroid offset uniform in a box of
+                        ``image_spread`` times the image size; the nearest node in that image chart
+                        steps towards it through its Jacobian (the occupied space is simple there);
+                        the rest are uniform in the sampling box
       sample_margin:    samples are drawn in the box of the memory's target-seeing samples,
                         widened by this much, within the joint limits, rad
       sample_radius:    a random configuration is matched to the nearest memory sample
@@ -91,8 +96,10 @@ class PlannerSettings:
     keep_target_bias: float = 0.5
     goal_bias: float = 0.1
     other_tree_bias: float = 0.3
-    local_bias: float = 0.4
+    local_bias: float = 0.2
     local_sigma: float = 0.15
+    image_bias: float = 0.3
+    image_spread: float = 1.0
     sample_margin: float = 0.15
     sample_radius: float = 0.3
     match_radius: float = 0.06
@@ -115,8 +122,8 @@ class PlannerSettings:
 
     explore_per_round: int = 8
     explore_delta: float = 0.02
-    prefill_centres: int = 48
-    prefill_spread: float = 0.2
+    prefill_centres: int = 96
+    prefill_spread: float = 0.3
     teach_readings: int = 5
     memory_capacity: int = 8192
     tree_capacity: int = 2048
