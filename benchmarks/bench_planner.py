@@ -82,12 +82,17 @@ def main(argv=None):
             print(f"{r['scene']:>16} {outliers:4.0%}  solved {r['solved']:3d}/{r['n']:<3d} [{lo:.2f},{hi:.2f}]  "
                   f"median {r['median_s']:.2f} s  p95 {r['p95_s']:.2f} s  {r['samples_per_s']:.0f} samples/s  "
                   f"device {r['device_fraction']:.0%}  cold {cold_s:.1f} s (compile {cold.compile_time_s:.1f} s)", flush=True)
-    out = os.path.join(ROOT, "benchmarks", "results", f"bench_planner{('_' + args.tag) if args.tag else ''}.json")
+            _write(args.tag, dict(device=device, jax=jax.__version__, load_average=os.getloadavg(), settings=st.__dict__,
+                                  summary=table, trials=trials))  # after every level: a cut-off run keeps its rows
+
+
+def _write(tag: str, result: dict):
+    out = os.path.join(ROOT, "benchmarks", "results", f"bench_planner{('_' + tag) if tag else ''}.json")
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out + ".tmp", "w") as fh:
-        json.dump(dict(device=device, jax=jax.__version__, settings=st.__dict__, summary=table, trials=trials), fh, indent=1)
+        json.dump(result, fh, indent=1)
     os.replace(out + ".tmp", out)
-    print("wrote", out)
+    print("wrote", out, flush=True)
 
 
 if __name__ == "__main__":

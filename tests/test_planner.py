@@ -15,7 +15,7 @@ import pytest
 
 import vmrrt
 from vmrrt.memory import Memory
-from vmrrt.planner import Plan, PlannerSettings, birrt, define, plan_with
+from vmrrt.planner import Plan, PlannerSettings, birrt, define, plan_with, teach
 from vmrrt.planner.smooth import path_length, smooth
 from vmrrt.types import Spec
 
@@ -264,3 +264,24 @@ def test_smoothing_shortens_and_keeps_every_margin(pinhole):
     far = y.copy()
     far[:, 0::2] += 700.0  # every target point outside the image
     assert smooth(problem.spec, q, far, Js, st) is None
+
+
+def test_teaching_survives_three_corrupted_readings_of_five():
+    truth = np.array([100.0, 200.0, 300.0, 250.0, 120.0, 330.0, 310.0, 90.0], np.float32)
+    calls = []
+
+    def observer(key, q):  # the first call corrupts point 0 in 3 of the 5 readings (scattered)
+        y = np.tile(truth, (q.shape[0], 1)) + 0.2 * np.asarray(jax.random.normal(key, (q.shape[0], 8)))
+        if not calls:
+            y[:3, :2] = [[10.0, 10.0], [600.0, 50.0], [330.0, 460.0]]
+        calls.append(q.shape[0])
+        return jnp.asarray(y)
+
+    taught, tq, ty = teach(jax.random.key(0), observer, np.zeros((1, 4)), n=5)
+    np.testing.assert_allclose(taught[0], truth, atol=0.5)
+    assert calls == [5, 5] and len(tq) == len(ty) == 10, "disagreeing readings are re-taken, every reading kept"
+    # agreeing readings: one round, the median of the five
+    calls.append(0)
+    taught, tq, _ = teach(jax.random.key(1), observer, np.zeros((2, 4)), n=5)
+    np.testing.assert_allclose(taught, np.tile(truth, (2, 1)), atol=0.5)
+    assert len(tq) == 10

@@ -75,6 +75,7 @@ def _run(scene, grader, outliers, estimator="tukey"):
 @pytest.mark.parametrize("outliers", [0.0, 0.2])
 def test_flagship_success_and_ground_truth(scene, grader, outliers):
     solved, bad = _run(scene, grader, outliers)
+    print(f"{outliers:.0%} outliers: {solved}/30 solved, {len(bad)} fail the ground-truth re-check {bad}")
     assert not bad, f"paths that fail the ground-truth re-check: {bad}"
     assert solved >= 28, f"{solved}/30 solved at {outliers:.0%} outliers"
 

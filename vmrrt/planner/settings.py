@@ -92,7 +92,7 @@ class PlannerSettings:
     batch: int = 16
     step: float = 0.12
     connect_steps: int = 2
-    connect_radius: float = 0.3
+    connect_radius: float = 0.2
     keep_target_bias: float = 0.5
     goal_bias: float = 0.1
     other_tree_bias: float = 0.3
@@ -134,7 +134,7 @@ class PlannerSettings:
     max_measurements: int = 20000
 
     shortcut: bool = True
-    shortcut_max: float = 0.3
+    shortcut_max: float = 0.2
     smooth: bool = True
     smooth_steps: int = 100
     smooth_lr: float = 0.004

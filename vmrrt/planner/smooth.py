@@ -29,9 +29,17 @@ def path_length(q: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=1)))
 
 
+def _bucket(K: int) -> int:
+    """Waypoint rows of the compiled optimiser: the next power of two >= K, at least 8."""
+    return max(8, 1 << (K - 1).bit_length())
+
+
 @functools.lru_cache(maxsize=None)
 def _optimiser(spec: Spec, K: int, L: int, steps: int):
-    """The jitted optimisation for one spec, waypoint count, edge resolution and step count."""
+    """The jitted optimisation for one spec, waypoint bucket, edge resolution and step count.
+
+    Paths shorter than the bucket repeat their last waypoint (zero-length edges); ``movable`` (K,)
+    says which waypoints may move (the interior of the real path)."""
     lo, hi = (jnp.asarray(v, jnp.float32) for v in spec.limits)
 
     def margins(q, y, J, q1, y1, J1):
@@ -48,8 +56,8 @@ def _optimiser(spec: Spec, K: int, L: int, steps: int):
 
     def loss(delta, q, y, J, w):
         margin_px, margin_rad, buffer, weight = w
-        qm = q.at[1:-1].add(delta)
-        ym = y.at[1:-1].add(jnp.einsum("kij,kj->ki", J[1:-1], delta))
+        qm = q + delta
+        ym = y + jnp.einsum("kij,kj->ki", J, delta)
         fov, occ, jm = jax.vmap(margins)(qm[:-1], ym[:-1], J[:-1], qm[1:], ym[1:], J[1:])
         # only margins the check can decide (finite, not UNDECIDED) steer the barrier
         decided = lambda m: (m > UNDECIDED_PX / 2) & (m < UNBOUNDED / 2)  # noqa: E731
@@ -58,16 +66,16 @@ def _optimiser(spec: Spec, K: int, L: int, steps: int):
                    + jnp.sum(hinge(jm, 2 * margin_rad, margin_rad)))
         return jnp.sum(jnp.diff(qm, axis=0) ** 2) + weight * barrier
 
-    def run(q, y, J, w, radius, lr):
+    def run(q, y, J, movable, w, radius, lr):
         opt = optax.adam(lr)
-        delta = jnp.zeros((K - 2, spec.nq), q.dtype)
+        delta = jnp.zeros((K, spec.nq), q.dtype)
         # NaN readings stay NaN (undelivered) through y + J delta; their gradient is masked by the margins
         y = jnp.where(jnp.isfinite(y), y, jnp.nan)
 
         def body(carry, _):
             d, s = carry
             g = jax.grad(loss)(d, q, y, J, w)
-            g = jnp.where(jnp.isfinite(g), g, 0.0)
+            g = jnp.where(jnp.isfinite(g) & movable[:, None], g, 0.0)
             u, s = opt.update(g, s, d)
             d = optax.apply_updates(d, u)
             n = jnp.linalg.norm(d, axis=1, keepdims=True)
@@ -95,13 +103,15 @@ def smooth(spec: Spec, q, y, J, st: PlannerSettings) -> tuple[np.ndarray, np.nda
         return None
     q, y, J = (np.asarray(a, np.float32) for a in (q, y, J))
     w = jnp.asarray([st.margin_px, st.margin_rad, st.smooth_buffer, st.smooth_weight], jnp.float32)
-    delta = np.asarray(_optimiser(spec, K, st.L, st.smooth_steps)(q, y, J, w, np.float32(st.smooth_radius),
-                                                                  np.float32(st.smooth_lr)))
+    Kb = _bucket(K)
+    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], Kb - K, axis=0)])  # noqa: E731
+    movable = (np.arange(Kb) > 0) & (np.arange(Kb) < K - 1)
+    delta = np.asarray(_optimiser(spec, Kb, st.L, st.smooth_steps)(pad(q), pad(y), pad(J), movable, w,
+                                                                   np.float32(st.smooth_radius), np.float32(st.smooth_lr)))[:K]
     if not np.all(np.isfinite(delta)):
         return None
-    qs, ys = q.copy(), y.copy()
-    qs[1:-1] += delta
-    ys[1:-1] += np.einsum("kij,kj->ki", J[1:-1], delta)
+    qs = q + delta
+    ys = y + np.einsum("kij,kj->ki", J, delta)
     chk = edge_checks(spec, qs, ys, J, [(i, i + 1) for i in range(K - 1)], st)
     if not np.all(chk["valid"]) or path_length(qs) >= path_length(q):
         return None
