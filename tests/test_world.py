@@ -15,6 +15,8 @@ FEATURE_TOL_PX = 1e-3   # float32 MJX vs float64 C, for points in the image (rou
                         # a point 1 mm in front of the lens lands 1e5 px away, where float32 gives ~10 px)
 SENSOR_TOL_PX = 1e-9    # relative: float64 pinhole vs MuJoCo's own camprojection sensor (same arithmetic)
 JACOBIAN_RTOL = 1e-4    # float64 jacfwd vs central differences with h = 1e-6 (error ~h^2 and 1e-10/h)
+POSE_TOL = 2e-6         # m and unit rotations: float32 rotation matrices vs MJX's float32 quaternions (~1e-7 each)
+RAY_DIST_TOL = 2e-6     # ray distance (1 = at the point): the same intersectors on poses within POSE_TOL
 
 
 def _with_sensors(scene):
@@ -118,3 +120,66 @@ def test_jit_and_batch_sizes_compile_once(world, flagship):
     world.features(around(flagship, 7, seed=5))      # 5 and 7 rows share the bucket of 8
     assert World(flagship, noise_px=2.0, outlier_ratio=0.5)._cam is world._cam  # compiled once per scene
     assert world._cam._features._cache_size() == n
+
+
+def _full_range(scene, n, seed):
+    lo, hi = scene.spec.limits
+    return np.random.default_rng(seed).uniform(lo, hi, (n, scene.spec.nq)).astype(np.float32)
+
+
+@pytest.mark.parametrize("path", [FLAGSHIP, FREE])
+def test_reduced_kinematics_and_rays_match_mjx(path):
+    """vmrrt._mjx.Chain and Rays (what the world computes) against mjx.kinematics + camlight + mjx.ray."""
+    from vmrrt._mjx import Chain, Rays, mjx, ray_geoms
+    scene = load_scene(path)
+    cam, m = World(scene)._cam, scene.model
+    mm = mjx.put_model(m, impl="jax")
+    d0 = mjx.make_data(mm)
+    geoms = ray_geoms(m, RAY_GROUPS)
+    rays = Rays(m, geoms)
+    sites = jnp.asarray(scene.site_ids)
+
+    def ref(q):
+        d = mjx.camlight(mm, mjx.kinematics(mm, d0.replace(qpos=jnp.asarray(scene.qpos_default, q.dtype).at[: q.shape[0]].set(q))))
+        pos, pts = d.cam_xpos[scene.camera_id], d.site_xpos[sites]
+        dist, gid = jax.vmap(lambda p: mjx.ray(mm, d, pos, p - pos, geomgroup=RAY_GROUPS))(pts)
+        return pos, d.cam_xmat[scene.camera_id], pts, d.geom_xpos[geoms], d.geom_xmat[geoms], dist, gid
+
+    def mine(q):
+        poses, world, _, pos = cam._camera_points(q)
+        _, rot = Chain.frame(poses, *cam._cam_frame)
+        frames = [Chain.frame(poses, m.geom_bodyid[g], m.geom_pos[g], quat_mat(m.geom_quat[g])) for g in geoms]
+        dist, gid = rays(pos, world, frames)
+        gpos = jnp.stack([jnp.stack([jnp.asarray(c, q.dtype) for c in f[0]]) for f in frames])
+        gmat = jnp.stack([jnp.asarray(f[1], q.dtype) for f in frames])
+        return jnp.stack(pos), jnp.asarray(rot, q.dtype), jnp.stack(world, -1), gpos, gmat, dist, gid
+
+    from vmrrt._mjx import quat_mat
+    q = np.concatenate([_full_range(scene, 400, 8), around(scene, 100, seed=9)])
+    a = [np.asarray(x) for x in jax.jit(jax.vmap(ref))(q)]
+    b = [np.asarray(x) for x in jax.jit(jax.vmap(mine))(q)]
+    for name, x, y in zip(("cam_xpos", "cam_xmat", "site_xpos", "geom_xpos", "geom_xmat"), a, b):
+        np.testing.assert_allclose(y, x, atol=POSE_TOL, err_msg=name)
+    hid_a, hid_b = (a[5] >= 0) & (a[5] < 1 - OCCLUSION_EPS), (b[5] >= 0) & (b[5] < 1 - OCCLUSION_EPS)
+    assert np.array_equal(hid_a, hid_b)
+    # a ray to a point on an edge or corner hits or grazes past by rounding: compare where it clearly hits
+    clear = hid_a & hid_b
+    np.testing.assert_allclose(b[5][clear], a[5][clear], atol=RAY_DIST_TOL)
+    assert np.array_equal(b[6][clear], a[6][clear])
+    assert len(np.unique(a[6][clear])) >= 4, "the sample must hit the obstacle and several arm geoms"
+
+
+def test_observed_visibility_matches_mj_ray(flagship, world):
+    """observe's visible (rays against the reduced geom set) == in front, in the image, not hidden by C mj_ray."""
+    q = np.concatenate([_full_range(flagship, 4000, 10), around(flagship, 100, seed=11)])  # the arm hides points in view rarely
+    visible = np.asarray(world.observe(jax.random.key(0), q).visible)
+    c = _C(flagship)
+    w, h = flagship.spec.image_size
+    arm = 0
+    for qi, v in zip(q.astype(np.float64), visible):
+        uv = c.features(qi)
+        hidden, body = _c_hidden(flagship, qi)
+        inside = np.isfinite(uv[:, 0]) & np.all((uv >= 0) & (uv <= [w, h]), axis=1)
+        assert np.array_equal(v, inside & ~hidden), (qi, v, inside & ~hidden)
+        arm += np.sum(inside & hidden & (body != flagship.obstacle_body))
+    assert arm >= 1, "the sample must contain points in view hidden by the arm itself"

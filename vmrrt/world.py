@@ -1,8 +1,10 @@
 """The simulated world: an MJX eye-in-hand camera that produces measurements and grades results.
 
-Pure JAX over MJX (``impl="jax"``): kinematics, ``mjx.camlight`` (kinematics alone leaves
-camera poses at zero), pinhole projection from the camera's ``fovy`` and resolution, and
-3D visibility by ``mjx.ray``. Two faces:
+Pure JAX: the kinematics of ``mjx.kinematics`` + ``mjx.camlight``, pinhole projection from the
+camera's ``fovy`` and resolution, and 3D visibility by the rays of ``mjx.ray``, each reduced to
+what the camera needs (``vmrrt._mjx.Chain`` and ``Rays``: only the bodies that move the camera or
+carry a site or a geom the rays can hit, only the geoms that can hide a point; checked against
+MJX and C MuJoCo in ``tests/test_world.py``). Two faces:
 
 * ``World.observer()`` for the planning side: ``(key, q) -> y``, readings only.
 * ``World.observe`` and the ground-truth methods for grading.
@@ -22,7 +24,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from vmrrt._mjx import mjx
+from vmrrt._mjx import Chain, Rays, quat_mat, ray_geoms
 from vmrrt.scene import Scene
 from vmrrt.types import Observation
 
@@ -30,25 +32,39 @@ Observer = Callable[[jax.Array, jax.Array], jax.Array]
 
 RAY_GROUPS = (1, 1, 1, 0, 0, 0)  # geom groups the visibility rays see: markers (group 3) are excluded
 OCCLUSION_EPS = 1e-3              # a point is hidden iff 0 <= ray distance < 1 - eps (points lie on surfaces)
+BEHIND_M = 1e-4                   # a geom on the camera's body this far behind the image plane can hide nothing in front
 
 
 class _Camera:
     """The compiled kinematics, projection, rays and measurement model of one scene.
 
     Shared by every ``World`` of the scene (noise and outlier ratio are traced arguments), so a
-    second world of the same scene compiles nothing.
+    second world of the same scene compiles nothing. Only what the camera needs is computed
+    (``vmrrt._mjx.Chain``, ``Rays``): the bodies that move the camera or carry a feature site or a
+    geom the rays can hit; rays are cast against the geoms ``mjx.ray`` would test with ``RAY_GROUPS``,
+    less those that provably never hide a point (see ``_ray_sets``).
     """
 
     def __init__(self, scene: Scene):
         self.scene, self.spec = scene, scene.spec
-        self._m = mjx.put_model(scene.model, impl="jax")
-        self._d0 = mjx.make_data(self._m)
-        self._qpos0 = jnp.asarray(scene.qpos_default)
+        m = scene.model
+        if int(m.cam_mode[scene.camera_id]) != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
+            raise ValueError(f"{scene.path!r}: camera 'eye' must be fixed to its body (mode 'fixed')")
         width, height = scene.spec.image_size
         self._size = jnp.array([width, height], jnp.float32)
-        self._f = (height / 2.0) / np.tan(np.deg2rad(scene.fovy) / 2.0)
-        self._sites = jnp.asarray(scene.site_ids)
-        self._geom_body = np.asarray(scene.model.geom_bodyid)
+        self._f = float((height / 2.0) / np.tan(np.deg2rad(scene.fovy) / 2.0))
+        d = mujoco.MjData(m)
+        d.qpos[:] = scene.qpos_default
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        self._occl_geoms, self._vis_geoms = _ray_sets(scene, d)
+        self._sites, cam = np.asarray(scene.site_ids), scene.camera_id
+        bodies = np.concatenate([m.site_bodyid[self._sites], m.cam_bodyid[[cam]], m.geom_bodyid[self._occl_geoms]])
+        self._chain = Chain(m, scene.qpos_default, scene.spec.nq, bodies)
+        self._cam_frame = (int(m.cam_bodyid[cam]), m.cam_pos[cam], quat_mat(m.cam_quat[cam]))
+        self._geom_frame = {int(g): (int(m.geom_bodyid[g]), m.geom_pos[g], quat_mat(m.geom_quat[g])) for g in self._occl_geoms}
+        self._occl_rays, self._vis_rays = Rays(m, self._occl_geoms), Rays(m, self._vis_geoms)
+        self._geom_body = np.asarray(m.geom_bodyid)
         self._observe = jax.jit(self._observe_batch)
         self._features = jax.jit(jax.vmap(self._features_one))
         self._jacobian = jax.jit(jax.vmap(jax.jacfwd(self._features_one)))
@@ -64,43 +80,46 @@ class _Camera:
             raise ValueError("q contains NaN or inf joint angles")
         return q
 
-    def _data(self, q: jax.Array):
-        qpos = self._qpos0.astype(q.dtype).at[: self.spec.nq].set(q)
-        d = mjx.kinematics(self._m, self._d0.replace(qpos=qpos))
-        return mjx.camlight(self._m, d)
+    def _camera_points(self, q: jax.Array):
+        """Body poses, the points in the world and camera frames (3 arrays (npts,) each), camera position (3 scalars)."""
+        poses = self._chain(q)
+        pos, rot = Chain.frame(poses, *self._cam_frame)
+        m = self.scene.model
+        sites = [Chain.frame(poses, m.site_bodyid[i], m.site_pos[i], np.eye(3))[0] for i in self._sites]
+        world = tuple(jnp.stack([jnp.asarray(p[k], q.dtype) for p in sites]) for k in range(3))
+        rel = tuple(w - c for w, c in zip(world, pos))
+        p_cam = tuple(rel[0] * rot[0][k] + rel[1] * rot[1][k] + rel[2] * rot[2][k] for k in range(3))  # rotᵀ (p − pos)
+        return poses, world, p_cam, pos
 
-    def _camera_points(self, d) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """Points in world and camera frames, and the camera position: (npts,3), (npts,3), (3,)."""
-        cam = self.scene.camera_id
-        pos, rot = d.cam_xpos[cam], d.cam_xmat[cam]
-        world = d.site_xpos[self._sites]
-        return world, (world - pos) @ rot, pos
-
-    def _project(self, p_cam: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Pinhole projection: pixels (npts,2) and in-front mask (npts,). NaN behind the camera."""
-        depth = -p_cam[:, 2]
+    def _project(self, p_cam) -> tuple[jax.Array, jax.Array]:
+        """Pinhole projection of camera-frame points (3 arrays (npts,)): pixels (npts,2), in-front mask (npts,). NaN behind."""
+        depth = -p_cam[2]
         front = depth > 1e-6
         safe = jnp.where(front, depth, 1.0)
         width, height = self.spec.image_size
-        u = width / 2.0 + self._f * p_cam[:, 0] / safe
-        v = height / 2.0 - self._f * p_cam[:, 1] / safe
+        u = width / 2.0 + self._f * p_cam[0] / safe
+        v = height / 2.0 - self._f * p_cam[1] / safe
         uv = jnp.stack([u, v], axis=-1)
         return jnp.where(front[:, None], uv, jnp.nan), front
 
     def _features_one(self, q: jax.Array) -> jax.Array:
-        _, p_cam, _ = self._camera_points(self._data(q))
+        _, _, p_cam, _ = self._camera_points(q)
         return self._project(p_cam)[0].reshape(-1)
 
-    def _rays(self, d, world: jax.Array, cam_pos: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Ray distance and hit geom from the camera to each point: (npts,), (npts,)."""
-        cast = lambda p: mjx.ray(self._m, d, cam_pos, p - cam_pos, geomgroup=RAY_GROUPS)
-        return jax.vmap(cast)(world)
+    def _rays(self, poses, world, cam_pos, visible_only: bool) -> tuple[jax.Array, jax.Array]:
+        """Ray distance and hit geom from the camera to each point: (npts,), (npts,).
+
+        With ``visible_only`` the geoms that can hide no point in front of the camera are left out:
+        right for every point in front of it, which are the only ones that can be visible.
+        """
+        rays = self._vis_rays if visible_only else self._occl_rays
+        frames = [Chain.frame(poses, *self._geom_frame[int(g)]) for g in rays.geoms]
+        return rays(cam_pos, world, frames)
 
     def _occlusion_one(self, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Per-point 3D occlusion: (hidden (npts,), hidden by the obstacle body (npts,))."""
-        d = self._data(q)
-        world, _, pos = self._camera_points(d)
-        dist, geom = self._rays(d, world, pos)
+        poses, world, _, pos = self._camera_points(q)
+        dist, geom = self._rays(poses, world, pos, visible_only=False)
         hidden = (dist >= 0) & (dist < 1.0 - OCCLUSION_EPS)
         by_obstacle = hidden & (jnp.asarray(self._geom_body)[jnp.maximum(geom, 0)] == self.scene.obstacle_body)
         return hidden, by_obstacle
@@ -109,28 +128,45 @@ class _Camera:
 
     def _visible_one(self, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Noise-free pixels (npts,2) and visibility (npts,): in front, inside the image, unoccluded."""
-        d = self._data(q)
-        world, p_cam, pos = self._camera_points(d)
+        poses, world, p_cam, pos = self._camera_points(q)
         uv, front = self._project(p_cam)
         inside = jnp.all((uv >= 0) & (uv <= self._size), axis=-1)
-        dist, _ = self._rays(d, world, pos)
+        dist, _ = self._rays(poses, world, pos, visible_only=True)
         hidden = (dist >= 0) & (dist < 1.0 - OCCLUSION_EPS)
         return uv, front & inside & ~hidden
 
     def _corrupt_one(self, key: jax.Array, uv: jax.Array, visible: jax.Array, noise_px, outlier_ratio):
-        """Noise and outliers for one measurement: (y (ny,), corrupted_points (npts,), corrupted ())."""
-        k_noise, k_row, k_pick, k_force, k_kind, k_pix, k_swap = jax.random.split(key, 7)
+        """Noise and outliers for one measurement: (y (ny,), corrupted_points (npts,), corrupted ()).
+
+        Random bits are most of the cost here, so one draw of 32-bit words serves the whole
+        measurement: a uniform each for the Gaussian noise (as ``jax.random.normal`` makes it), the
+        random pixels, the swap partners, the row and the forced point, and one bit each for the
+        points picked and the kind of corruption (Bernoulli ½). A uniform choice among the m
+        candidates of a mask takes the candidate of rank floor(u m).
+        """
         npts = uv.shape[0]
-        noisy = uv + noise_px * jax.random.normal(k_noise, uv.shape, uv.dtype)
-        row = (jax.random.uniform(k_row) < outlier_ratio) & jnp.any(visible)
-        pick = jax.random.bernoulli(k_pick, 0.5, (npts,)) & visible
-        forced = jax.nn.one_hot(_random_choice(k_force, visible), npts, dtype=bool)
+        n_bit_words = -(-2 * npts // 32)
+        words = jax.random.bits(key, (5 * npts + 2 + n_bit_words,), jnp.uint32)
+        u = _uniform(words[: 5 * npts + 2])
+        noise = _normal(u[: 2 * npts]).reshape(npts, 2).astype(uv.dtype)
+        u_pix = u[2 * npts:4 * npts].reshape(npts, 2).astype(uv.dtype)
+        u_partner, u_row, u_force = u[4 * npts:5 * npts], u[5 * npts], u[5 * npts + 1]
+        bit = jnp.arange(2 * npts)
+        coin = ((words[5 * npts + 2 + bit // 32] >> (bit % 32).astype(jnp.uint32)) & 1) == 1
+        pick, swap = coin[:npts] & visible, coin[npts:]
+        noisy = uv + noise_px * noise
+        vis = visible.astype(jnp.int32)
+        n_vis = jnp.sum(vis)
+        rank = jnp.asarray(np.tril(np.ones((npts, npts), np.int32))) @ vis - 1  # rank among the delivered points
+        row = (u_row < outlier_ratio) & (n_vis > 0)
+        forced = visible & (rank == _choose(u_force, n_vis))
         pick = jnp.where(jnp.any(pick), pick, forced) & row
-        others = visible[None, :] & ~jnp.eye(npts, dtype=bool)
-        partner = jax.vmap(_random_choice)(jax.random.split(k_swap, npts), others)
-        can_swap = jnp.any(others, axis=1)
-        swap = jax.random.bernoulli(k_kind, 0.5, (npts,)) & can_swap
-        pixel = jax.random.uniform(k_pix, uv.shape, uv.dtype) * self._size.astype(uv.dtype)
+        count = n_vis - vis                                # delivered points other than this one
+        k = _choose(u_partner, count)
+        k = k + (visible & (k >= rank)).astype(jnp.int32)  # skip the point itself
+        partner = jnp.argmax(visible[None, :] & (rank[None, :] == k[:, None]), axis=1)
+        swap = swap & (count > 0)
+        pixel = u_pix * self._size.astype(uv.dtype)
         bad = jnp.where(swap[:, None], noisy[partner], pixel)
         y = jnp.where(pick[:, None], bad, noisy)
         y = jnp.where(visible[:, None], y, jnp.nan)
@@ -142,6 +178,54 @@ class _Camera:
         corrupt = functools.partial(self._corrupt_one, noise_px=noise_px, outlier_ratio=outlier_ratio)
         y, points, rows = jax.vmap(corrupt)(keys, uv, visible)
         return Observation(y=y, visible=visible, corrupted_points=points, corrupted=rows)
+
+
+def _ray_sets(scene: Scene, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+    """The geoms the rays are cast against: (for occlusion of any point, for visibility of points in front).
+
+    Both start from what ``mjx.ray`` tests with ``RAY_GROUPS`` (``vmrrt._mjx.ray_geoms``) and leave
+    out only geoms that can never make ``0 <= dist < 1 - OCCLUSION_EPS``, so the result is exact:
+
+    * a plane welded to the world with every feature site (all on static bodies) strictly on its
+      front side: a ray from a camera in front of it to a point in front of it hits the plane, if
+      at all, beyond the point (dist >= 1); from behind it, it hits only its back (no hit);
+    * for visibility only: a geom welded to the camera's body that lies wholly behind the image
+      plane (depth < -``BEHIND_M``). The segment from the camera to a point in front of it, and
+      the ray beyond, lie in depth >= 0. Points behind the camera are never visible anyway.
+    """
+    m = scene.model
+    geoms = ray_geoms(m, RAY_GROUPS)
+    sites = np.asarray(scene.site_ids)
+    static_sites = bool(np.all(m.body_weldid[m.site_bodyid[sites]] == 0))
+    occl = []
+    for g in geoms:
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE and static_sites and m.body_weldid[m.geom_bodyid[g]] == 0:
+            local_z = (d.site_xpos[sites] - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)[:, 2]
+            if np.all(local_z > 0):
+                continue
+        occl.append(g)
+    cam = scene.camera_id
+    cam_weld = m.body_weldid[m.cam_bodyid[cam]]
+    cam_pos, cam_rot = d.cam_xpos[cam], d.cam_xmat[cam].reshape(3, 3)
+    vis = []
+    for g in occl:
+        if m.body_weldid[m.geom_bodyid[g]] == cam_weld and m.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE:
+            R = cam_rot.T @ d.geom_xmat[g].reshape(3, 3)        # geom axes in the camera frame
+            centre = cam_rot.T @ (d.geom_xpos[g] - cam_pos)
+            size, t = m.geom_size[g], m.geom_type[g]
+            zr = R[2]                                           # camera z of each geom axis
+            if t == mujoco.mjtGeom.mjGEOM_BOX:
+                reach = np.sum(size * np.abs(zr))
+            elif t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                reach = size[0] + size[1] * abs(zr[2])
+            elif t == mujoco.mjtGeom.mjGEOM_SPHERE:
+                reach = size[0]
+            else:  # ellipsoid
+                reach = float(np.sqrt(np.sum((size * zr) ** 2)))
+            if -centre[2] + reach < -BEHIND_M:              # deepest point of the geom, depth = -z
+                continue
+        vis.append(g)
+    return np.asarray(occl, np.int64), np.asarray(vis, np.int64)
 
 
 @functools.lru_cache(maxsize=32)
@@ -212,10 +296,23 @@ def _bucketed(fn, q: jax.Array):
     return jax.tree_util.tree_map(lambda a: a[:b], fn(q))
 
 
-def _random_choice(key: jax.Array, mask: jax.Array) -> jax.Array:
-    """Uniform index among ``mask``'s True entries (0 when there are none)."""
-    scores = jnp.where(mask, jax.random.uniform(key, mask.shape), -1.0)
-    return jnp.argmax(scores)
+_NORMAL_LO = np.nextafter(np.float32(-1.0), np.float32(0.0))
+
+
+def _uniform(words: jax.Array) -> jax.Array:
+    """Uniforms in [0, 1) from 32-bit words, as ``jax.random.uniform`` makes them (float32)."""
+    return jax.lax.bitcast_convert_type((words >> 9) | np.uint32(0x3F800000), jnp.float32) - 1.0
+
+
+def _normal(u: jax.Array) -> jax.Array:
+    """Standard normals from uniforms in [0, 1), as ``jax.random.normal`` makes them (float32)."""
+    lo = jnp.float32(_NORMAL_LO)
+    return np.float32(np.sqrt(2)) * jax.lax.erf_inv(jnp.maximum(lo, u * (1.0 - lo) + lo))
+
+
+def _choose(u: jax.Array, m: jax.Array) -> jax.Array:
+    """Uniform index in 0 … m − 1 from a uniform ``u`` in [0, 1) (0 when m is 0)."""
+    return jnp.clip(jnp.floor(u * m).astype(jnp.int32), 0, jnp.maximum(m - 1, 0))
 
 
 def _contacts(scene: Scene, q: np.ndarray) -> np.ndarray:
