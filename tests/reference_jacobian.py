@@ -61,7 +61,7 @@ def _weight(estimator, u):
     return 1.0
 
 
-def reference_fit(estimator, dq, y, valid, subsets=None, n_iter=8, n_rescale=3, min_scale=1e-3):
+def reference_fit(estimator, dq, y, valid, subsets=None, n_iter=8, n_rescale=3, min_scale=1e-3, n_score=16):
     """Float64 loop reference of ``vmrrt.jacobian.fit``.
 
     Returns a dict: J (ny, nq), y0 (ny,), weights (K, npts), scale (npts,), point_ok (npts,).
@@ -106,7 +106,7 @@ def reference_fit(estimator, dq, y, valid, subsets=None, n_iter=8, n_rescale=3, 
                     th = np.linalg.solve(X[sub], Y[sub])
                 except np.linalg.LinAlgError:
                     continue
-                score = np.median(resid(th))
+                score = np.median(resid(th)[:n_score])  # the first n_score valid neighbours
                 if score < best:
                     best, theta = score, th
             sc = 1.0

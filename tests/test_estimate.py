@@ -78,7 +78,7 @@ def test_chunking_and_vmap_equal_a_loop(synthetic):
 
 def test_appending_does_not_recompile(synthetic):
     mem, q, y, queries = synthetic
-    run = est_mod._compiled(K, "huber", 16, 8, 1024, 4096)
+    run = est_mod._compiled(K, "huber", 16, 8, 1024, None, est_mod.N_SCORE)
     before = run._cache_size()
     e1 = estimate_jacobians(mem, queries, k=K, estimator="huber")
     grown = mem.add(q[:100] + 1e-4, y[:100])

@@ -12,7 +12,9 @@ from vmrrt.jacobian import broyden, fit, fit_huber, fit_ls, fit_tukey, subset_in
 
 K = 32
 _REF_TOL = 2e-3  # relative: float32 normal equations vs float64 solves on unit-scaled offsets
-_SCALE_TOL = 5e-3  # relative: MAD scales from float32 residuals
+_SCALE_TOL = 1e-2  # relative: MAD scales from float32 residuals; two subsets whose LMedS scores tie within
+# 0.3 % (seed 2, 30 %) can start float32 and float64 from different subsets, and the IRLS then fixes
+# its scale 0.7 % apart
 _NOISEFREE_TOL = 2e-2  # the bound for noise-free data (curvature of the true map is the error)
 _BROYDEN_SECANT_TOL = 1e-4
 _JIT_TOL = 1e-4  # relative Frobenius: XLA fuses float32 reductions differently when jitted  # float32 rounding of J dq for pixel-sized entries
@@ -54,7 +56,7 @@ def test_matches_float64_reference(estimator, ratio):
             assert relerr(f.J[rows], ref["J"][rows]) < _REF_TOL, (estimator, seed, p)
         np.testing.assert_allclose(f.y0, ref["y0"], rtol=_REF_TOL, atol=1e-2)
         np.testing.assert_allclose(f.scale, ref["scale"], rtol=_SCALE_TOL, atol=1e-4)
-        np.testing.assert_allclose(f.weights, ref["weights"], atol=2e-2)
+        np.testing.assert_allclose(f.weights, ref["weights"], atol=3e-2)  # 0.7 % in scale: 0.02 in a Tukey weight
         np.testing.assert_array_equal(f.point_ok, ref["point_ok"])
 
 

@@ -15,7 +15,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from vmrrt.jacobian import ESTIMATORS, fit
+from vmrrt.jacobian import ESTIMATORS, N_SCORE, fit
 from vmrrt.memory import Memory, knn
 
 OUTLIER_THRESHOLD = 5.0  # standardised residual (pixel distance / scale) above which a reading is an outlier
@@ -60,7 +60,8 @@ class Estimate:
     outlier: jax.Array
 
 
-def estimate_one(key, memory: Memory, q0, y0, nb_idx, nb_mask, threshold, max_cond, *, estimator, n_subsets, n_iter):
+def estimate_one(key, memory: Memory, q0, y0, nb_idx, nb_mask, threshold, max_cond, *, estimator, n_subsets, n_iter,
+                 n_score=N_SCORE):
     """Fit of one query's neighbourhood and the label of its reading ``y0`` (NaN: none).
 
     Unbatched kernel (``q0`` (nq,), ``y0`` (ny,), ``nb_idx``/``nb_mask`` (k,)); returns
@@ -69,7 +70,7 @@ def estimate_one(key, memory: Memory, q0, y0, nb_idx, nb_mask, threshold, max_co
     rows = jnp.maximum(nb_idx, 0)
     f = fit(
         key, memory.q[rows] - q0, memory.y[rows], nb_mask,
-        estimator=estimator, n_subsets=n_subsets, n_iter=n_iter,
+        estimator=estimator, n_subsets=n_subsets, n_iter=n_iter, n_score=n_score,
     )
     npts = memory.npts
     y_pred = jnp.where(jnp.repeat(f.point_ok, 2), f.y0, jnp.nan)
@@ -88,8 +89,8 @@ def estimate_one(key, memory: Memory, q0, y0, nb_idx, nb_mask, threshold, max_co
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(k: int, estimator: str, n_subsets: int, n_iter: int, query_chunk: int, memory_chunk: int):
-    kernel = functools.partial(estimate_one, estimator=estimator, n_subsets=n_subsets, n_iter=n_iter)
+def _compiled(k: int, estimator: str, n_subsets: int, n_iter: int, query_chunk: int, memory_chunk, n_score: int = N_SCORE):
+    kernel = functools.partial(estimate_one, estimator=estimator, n_subsets=n_subsets, n_iter=n_iter, n_score=n_score)
 
     def run(memory, q, y, exclude, key, radius, threshold, max_cond):
         B = q.shape[0]
@@ -135,8 +136,9 @@ def estimate_jacobians(
     max_cond: float = MAX_COND,
     n_subsets: int = 16,
     n_iter: int = 8,
+    n_score: int = N_SCORE,
     query_chunk: int = 1024,
-    memory_chunk: int = 4096,
+    memory_chunk: int | None = None,
 ) -> Estimate:
     """Robust visual-motor Jacobians at ``B`` query configurations, in one compiled call.
 
@@ -186,10 +188,11 @@ def estimate_jacobians(
     radius = jnp.inf if radius is None else float(radius)
     if not radius > 0:
         raise ValueError(f"radius must be > 0, got {radius}")
-    if n_subsets < 1 or n_iter < 0 or query_chunk < 1 or memory_chunk < 1:
-        raise ValueError("n_subsets, query_chunk and memory_chunk must be >= 1 and n_iter >= 0")
+    if n_subsets < 1 or n_iter < 0 or n_score < 1 or query_chunk < 1 or (memory_chunk is not None and memory_chunk < 1):
+        raise ValueError("n_subsets, n_score, query_chunk and memory_chunk must be >= 1 and n_iter >= 0")
     key = jax.random.key(0) if key is None else key
-    run = _compiled(int(k), estimator, int(n_subsets), int(n_iter), int(query_chunk), int(memory_chunk))
+    run = _compiled(int(k), estimator, int(n_subsets), int(n_iter), int(query_chunk),
+                    None if memory_chunk is None else int(memory_chunk), int(n_score))
     return run(memory, q, y, exclude, key, jnp.float32(radius), jnp.float32(threshold), jnp.float32(max_cond))
 
 

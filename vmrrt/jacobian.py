@@ -18,11 +18,13 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 ESTIMATORS = ("ls", "huber", "tukey")
 HUBER_C = 2.0  # pixel-distance residual in units of the scale; ~95% efficiency for 2-D Gaussian
 TUKEY_C = 4.685  # Tukey biweight cut-off in units of the scale
 RAYLEIGH_MEDIAN = 1.1774100225154747  # median of |r|/sigma for a 2-D Gaussian residual (sqrt(2 ln 2))
+N_SCORE = 16  # neighbours whose median residual scores a minimal subset (the nearest valid ones)
 
 
 # ----------------------------------------------------------------------------------- Broyden
@@ -150,6 +152,7 @@ def fit(
     n_subsets: int = 16,
     n_iter: int = 8,
     n_rescale: int = 3,
+    n_score: int = N_SCORE,
     min_scale: float = 1e-3,
 ) -> Fit:
     """Fits ``y ≈ y0 + J dq`` to one neighbourhood by LS, or Huber / Tukey IRLS.
@@ -205,7 +208,7 @@ def fit(
     ypt = jnp.swapaxes(yp, 0, 1)  # (npts, K, 2)
 
     def residuals(theta):  # theta (npts, m, 2) -> pixel distances (npts, K)
-        return _residuals(X, ypt, [theta[..., i, None, :] for i in range(m)])
+        return _residuals(X, ypt, theta)
 
     def mad_scale(r, mask):
         n = mask.sum(-1)
@@ -215,7 +218,7 @@ def fit(
 
     theta = _wls(X, yp, w_valid)
     if estimator != "ls":
-        theta = _lmeds_start(key, X, yp, pvalid, n_subsets)
+        theta = _lmeds_start(key, X, yp, pvalid, n_subsets, n_score)
         weight_fn = _huber if estimator == "huber" else _tukey
         mask = pvalid.T
 
@@ -286,24 +289,35 @@ def _tukey(u):
 def _masked_median(x: jax.Array, mask: jax.Array) -> jax.Array:
     """Median of ``x`` over its last axis where ``mask``; +inf where the mask is empty.
 
-    Only the smallest half is selected (``lax.top_k``), cheaper than a full sort.
+    Sort-free, by counting comparisons: with ``rank_i = #{j : x_j < x_i}``, the p-th smallest
+    value (0-based) is ``max{x_i : rank_i <= p}``, ties included. For the 16-64 values of a
+    neighbourhood these ``K²`` compares are one fused elementwise pass, several times faster
+    than ``lax.top_k`` or ``sort`` over many short rows on XLA's CPU backend.
     """
     K = x.shape[-1]
     n = mask.sum(-1)
-    small = -jax.lax.top_k(-jnp.where(mask, x, jnp.inf), K // 2 + 1)[0]  # ascending
-    lo = jnp.take_along_axis(small, jnp.maximum((n - 1) // 2, 0)[..., None], axis=-1)[..., 0]
-    hi = jnp.take_along_axis(small, (n // 2)[..., None], axis=-1)[..., 0]
-    return jnp.where(n > 0, 0.5 * (lo + hi), jnp.inf)
+    # Materialised first: fused into the K compares, the producer of x would run K times.
+    x = jax.lax.optimization_barrier(jnp.where(mask, x, jnp.inf))
+    rank = sum((x[..., j, None] < x).astype(jnp.int32) for j in range(K))  # (..., K)
+    lo = jnp.maximum((n - 1) // 2, 0)[..., None]
+    hi = (n // 2)[..., None]
+    a = jnp.max(jnp.where(rank <= lo, x, -jnp.inf), axis=-1)
+    b = jnp.max(jnp.where(rank <= hi, x, -jnp.inf), axis=-1)
+    return jnp.where(n > 0, 0.5 * (a + b), jnp.inf)
 
 
-def _residuals(X: jax.Array, ypt: jax.Array, theta: list) -> jax.Array:
-    """Pixel distances ``‖y − [1, dq] θ‖``: X (K, m), ypt (npts, K, 2), θ m × (..., npts, 1, 2) -> (..., npts, K).
+def _residuals(X: jax.Array, ypt: jax.Array, theta: jax.Array) -> jax.Array:
+    """Pixel distances ``‖y − [1, dq] θ‖``: X (K, m) or per point (npts, K, m), ypt (npts, K, 2),
+    θ (..., npts, m, 2) -> (..., npts, K).
 
-    Written as sums over the m columns (not ``einsum``): XLA's CPU backend turns the tiny
-    batched contractions into slow loops of small matrix products, while these fuse.
+    Written as sums over the m columns, u and v apart (not ``einsum``): one fused
+    elementwise pass; XLA's CPU backend is 3-4x slower on the equivalent batched contraction
+    followed by the transposes it needs.
     """
-    d = sum(X[:, i, None] * theta[i] for i in range(X.shape[1])) - ypt
-    return jnp.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+    m = X.shape[-1]
+    du = sum(X[..., i] * theta[..., i, 0, None] for i in range(m)) - ypt[..., 0]
+    dv = sum(X[..., i] * theta[..., i, 1, None] for i in range(m)) - ypt[..., 1]
+    return jnp.sqrt(du * du + dv * dv)
 
 
 def _spd_solve(G: list, b: list) -> jax.Array:
@@ -339,13 +353,32 @@ def _ridge(G: list) -> list:
 
 
 def _wls(X: jax.Array, yp: jax.Array, w: jax.Array) -> jax.Array:
-    """Per-point weighted LS: X (K, m), yp (K, npts, 2), w (npts, K) -> theta (npts, m, 2)."""
+    """Per-point weighted LS: X (K, m), yp (K, npts, 2), w (npts, K) -> theta (npts, m, 2).
+
+    The normal equations of all points come from two small matrix products per
+    neighbourhood (``Σ_k w_pk x_ki x_kj`` and ``Σ_k w_pk x_ki y_pkc``), batched GEMMs under
+    ``vmap``; the ``m × m`` systems are then solved by the unrolled Cholesky.
+    """
     m = X.shape[1]
-    cols = [X[:, i] for i in range(m)]
-    G = [[jnp.sum(w * (cols[i] * cols[j]), axis=-1) if j <= i else None for j in range(m)] for i in range(m)]
-    wy = w[..., None] * jnp.swapaxes(yp, 0, 1)  # (npts, K, 2)
-    b = [jnp.sum(cols[i][:, None] * wy, axis=-2) for i in range(m)]
-    return _spd_solve(_ridge(G), b)
+    ii, jj = np.tril_indices(m)
+    pos = {(int(i), int(j)): t for t, (i, j) in enumerate(zip(ii, jj))}
+    Gf = w @ (X[:, ii] * X[:, jj])  # (npts, m(m+1)/2)
+    bf = jnp.einsum("pkc,ki->pic", w[..., None] * jnp.swapaxes(yp, 0, 1), X)  # (npts, m, 2)
+    G = [[Gf[:, pos[i, j]] if j <= i else None for j in range(m)] for i in range(m)]
+    return _spd_solve(_ridge(G), [bf[:, i] for i in range(m)])
+
+
+def _valid_order(pvalid: jax.Array):
+    """Per point, the neighbours with a valid reading first, in their order: (npts, K) indices and counts (npts,).
+
+    The p-th valid neighbour (p < n) is the number of neighbours with at most p valid ones
+    up to and including them: a stable partition by counting, without a sort. Entries past
+    ``n`` are arbitrary (but in range).
+    """
+    K = pvalid.shape[0]
+    c = jnp.cumsum(pvalid.T.astype(jnp.int32), axis=-1)  # (npts, K)
+    perm = sum((c[:, k, None] <= jnp.arange(K)).astype(jnp.int32) for k in range(K))
+    return jnp.minimum(perm, K - 1), pvalid.sum(0)
 
 
 def subset_indices(key: jax.Array, pvalid: jax.Array, n_subsets: int, m: int) -> jax.Array:
@@ -361,36 +394,48 @@ def subset_indices(key: jax.Array, pvalid: jax.Array, n_subsets: int, m: int) ->
       neighbour indices; arbitrary where a point has fewer than m valid        (S, npts, m)
     """
     K, npts = pvalid.shape
-    perm = jnp.argsort(~pvalid.T, axis=-1, stable=True)  # (npts, K): valid neighbours first
-    n = pvalid.sum(0)  # (npts,)
+    perm, n = _valid_order(pvalid)
     uni = jax.random.uniform(key, (n_subsets, m))
-    chosen = []
+    chosen, srt = [], []  # draw order, and the same positions ascending
     for j in range(m):  # uniform without replacement: the r-th of the not yet chosen
         r = jnp.floor(uni[:, j, None] * jnp.maximum(n - j, 1)).astype(jnp.int32)
         r = jnp.minimum(r, jnp.maximum(n - j - 1, 0))
-        if chosen:
-            srt = jnp.sort(jnp.stack(chosen, -1), axis=-1)
-            for i in range(j):
-                r = r + (r >= srt[..., i])
+        for s in srt:
+            r = r + (r >= s)
+        lo = [jnp.full_like(r, -1)] + srt
+        hi = srt + [jnp.full_like(r, K)]
+        srt = [jnp.minimum(hi[i], jnp.maximum(lo[i], r)) for i in range(j + 1)]  # insert r
         chosen.append(r)
     pos = jnp.minimum(jnp.stack(chosen, -1), K - 1)  # (S, npts, m)
     return jnp.take_along_axis(jnp.broadcast_to(perm, (n_subsets, npts, K)), pos, axis=-1)
 
 
-def _lmeds_start(key, X, yp, pvalid, n_subsets):
-    """Best of ``n_subsets`` exact fits to random minimal subsets, per point, by median residual."""
+def _lmeds_start(key, X, yp, pvalid, n_subsets, n_score):
+    """Best of ``n_subsets`` exact fits to random minimal subsets, per point, by median residual.
+
+    The median is taken over the first ``n_score`` neighbours with a valid reading of the
+    point (the nearest, when neighbours come nearest first), or all of them if fewer.
+    """
     K, m = X.shape
     npts = yp.shape[1]
+    ypt = jnp.swapaxes(yp, 0, 1)  # (npts, K, 2)
+    pts = jnp.arange(npts)
     idx = subset_indices(key, pvalid, n_subsets, m)  # (S, npts, m)
-    pts = jnp.arange(npts)[None, :]
-    rows = [idx[..., k] for k in range(m)]  # m x (S, npts)
-    Xs = [[X[rows[k], i] for i in range(m)] for k in range(m)]  # [member][column] (S, npts)
-    Ys = [yp[rows[k], pts] for k in range(m)]  # (S, npts, 2)
+    Xg = X[idx]  # (S, npts, member, column): whole rows, one gather
+    Yg = ypt[pts[None, :, None], idx]  # (S, npts, member, 2)
+    Xs = [[Xg[..., k, i] for i in range(m)] for k in range(m)]  # [member][column] (S, npts)
+    Ys = [Yg[..., k, :] for k in range(m)]  # (S, npts, 2)
     G = [[sum(Xs[k][i] * Xs[k][j] for k in range(m)) if j <= i else None for j in range(m)] for i in range(m)]
     b = [sum(Xs[k][i][..., None] * Ys[k] for k in range(m)) for i in range(m)]
     theta = _spd_solve(_ridge(G), b)  # (S, npts, m, 2)
-    r = _residuals(X, jnp.swapaxes(yp, 0, 1), [theta[..., i, None, :] for i in range(m)])  # (S, npts, K)
-    score = _masked_median(r, jnp.broadcast_to(pvalid.T, r.shape))
+    if n_score >= K:
+        r = _residuals(X, ypt, theta)  # (S, npts, K)
+        score = _masked_median(r, jnp.broadcast_to(pvalid.T, r.shape))
+    else:
+        perm, n = _valid_order(pvalid)
+        sel = perm[:, :n_score]  # (npts, n_score)
+        r = _residuals(X[sel], ypt[pts[:, None], sel], theta)  # (S, npts, n_score)
+        score = _masked_median(r, jnp.broadcast_to(jnp.arange(n_score) < n[:, None], r.shape))
     best = jnp.argmin(jnp.where(jnp.isfinite(score), score, jnp.inf), axis=0)  # (npts,)
     return jnp.take_along_axis(theta, best[None, :, None, None], axis=0)[0]
 

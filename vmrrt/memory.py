@@ -130,18 +130,32 @@ class Neighbors:
     point_count: jax.Array
 
 
+def _group_size(capacity: int, k: int) -> int:
+    """Rows per group of the two-stage kNN: the power of two nearest sqrt(capacity / k), in [4, 32]."""
+    g = max(capacity / max(k, 1), 1.0) ** 0.5
+    return int(min(max(2 ** round(np.log2(g)), 4), 32))
+
+
 def knn(
     memory: Memory,
     q: jax.Array,
     k: int,
     radius: float | jax.Array = jnp.inf,
     exclude: jax.Array | None = None,
-    chunk: int = 4096,
+    chunk: int | None = None,
+    group: int | None = None,
 ) -> Neighbors:
-    """Batched, radius-limited k-nearest neighbours in joint space by chunked brute force.
+    """Batched, radius-limited k-nearest neighbours in joint space: exact two-stage brute force.
 
-    Written for a batch (a brute-force scan is a dense ``(B, chunk)`` distance block):
-    memory rows are scanned ``chunk`` at a time and merged into a running top-``k``.
+    Memory rows are taken in consecutive groups of ``group`` rows. Stage 1 computes every
+    query-row distance but keeps only each group's smallest, in one fused elementwise pass
+    (the memory laid out group-major, so the minimum over a group is a running ``minimum``
+    of contiguous arrays; nothing of size ``B · capacity`` is stored). Stage 2 selects the
+    ``k`` groups of smallest minima: each of the ``k`` nearest rows lies in one of them (a
+    row in another group has ``k`` distinct rows, the selected groups' minima, no farther),
+    so the ``k`` nearest of those ``k · group`` candidates, recomputed by the same formula,
+    are the answer. ``top_k`` then runs over ``capacity / group + k · group`` values per query
+    instead of ``capacity``.
 
     Args:
       memory:  the sample store
@@ -149,7 +163,9 @@ def knn(
       k:       neighbours per query (static), at most ``memory.capacity``
       radius:  largest joint-space distance of a neighbour, rad
       exclude: a memory row to skip per query (e.g. the query's own), -1 for none (B,)
-      chunk:   memory rows per scan step (static)
+      chunk:   memory rows per stage-1 step (static; None: the whole memory in one step,
+               which stores ``B · capacity / group`` minima)
+      group:   rows per group (static; None: a power of two near ``sqrt(capacity / k)``)
 
     Returns:
       ``Neighbors``.
@@ -159,29 +175,57 @@ def knn(
         raise ValueError(f"knn expects q of shape (B, {memory.nq}), got {q.shape}")
     if not 1 <= k <= memory.capacity:
         raise ValueError(f"knn needs 1 <= k <= memory capacity ({memory.capacity}), got k={k}")
-    B = q.shape[0]
+    B, nq = q.shape
     exclude = jnp.full((B,), -1, jnp.int32) if exclude is None else jnp.asarray(exclude, jnp.int32)
     if exclude.shape != (B,):
         raise ValueError(f"knn expects exclude of shape ({B},), got {exclude.shape}")
-    chunk = int(min(chunk, memory.capacity))
-    nchunks = -(-memory.capacity // chunk)
-    pad = nchunks * chunk - memory.capacity
-    mq = jnp.pad(memory.q, ((0, pad), (0, 0))).reshape(nchunks, chunk, memory.nq)
-    mv = jnp.pad(memory.valid, (0, pad)).reshape(nchunks, chunk)
+    g = _group_size(memory.capacity, k) if group is None else int(group)
+    g = max(1, min(g, memory.capacity))
+    ngroups = -(-memory.capacity // g)
+    per_step = ngroups if chunk is None else max(1, min(int(chunk) // g, ngroups))  # groups per stage-1 step
+    nsteps = -(-ngroups // per_step)
+    pad = nsteps * per_step * g - memory.capacity
+    mq = jnp.pad(memory.q, ((0, pad), (0, 0))).reshape(-1, g, nq)  # (groups, g, nq)
+    mv = jnp.pad(memory.valid, (0, pad)).reshape(-1, g)  # (groups, g)
+    qc = [q[:, j, None] for j in range(nq)]  # (B, 1) each
+    ex = exclude[:, None]
 
-    def scan_chunk(best, inp):
-        best_d, best_i = best
-        c, cq, cv = inp
-        rows = c * chunk + jnp.arange(chunk, dtype=jnp.int32)
-        d2 = jnp.sum((q[:, None, :] - cq[None]) ** 2, axis=-1)  # (B, chunk)
-        d2 = jnp.where(cv[None] & (rows[None] != exclude[:, None]), d2, jnp.inf)
-        cand_d = jnp.concatenate([best_d, d2], axis=1)
-        cand_i = jnp.concatenate([best_i, jnp.broadcast_to(rows, (B, chunk))], axis=1)
-        neg, pos = jax.lax.top_k(-cand_d, k)
-        return (-neg, jnp.take_along_axis(cand_i, pos, axis=1)), None
+    def dist2(cols, rows, ok):
+        """Squared distances of the queries to rows with coordinates ``cols`` (nq arrays broadcast to (B, ...))."""
+        d2 = sum((qc[j] - cols[j]) ** 2 for j in range(nq))
+        return jnp.where(ok & (rows != ex), d2, jnp.inf)
 
-    init = (jnp.full((B, k), jnp.inf, q.dtype), jnp.full((B, k), -1, jnp.int32))
-    (d2, idx), _ = jax.lax.scan(scan_chunk, init, (jnp.arange(nchunks), mq, mv))
+    # Stage 1: group minima (B, groups). Layout (steps, g, nq, groups per step).
+    lay = mq.reshape(nsteps, per_step, g, nq).transpose(0, 2, 3, 1)
+    vlay = mv.reshape(nsteps, per_step, g).transpose(0, 2, 1)
+
+    def group_min(s, cq, cv):
+        first = (s * per_step + jnp.arange(per_step, dtype=jnp.int32)) * g  # first row of each group
+        out = None
+        for i in range(g):
+            d2 = dist2([cq[i, j][None] for j in range(nq)], (first + i)[None], cv[i][None])
+            out = d2 if out is None else jnp.minimum(out, d2)
+        return out  # (B, per_step)
+
+    if nsteps == 1:
+        gmin = group_min(0, lay[0], vlay[0])
+    else:
+        gmin = jax.lax.map(lambda a: group_min(*a), (jnp.arange(nsteps), lay, vlay))
+        gmin = jnp.moveaxis(gmin, 0, 1).reshape(B, nsteps * per_step)
+    gmin = gmin[:, :ngroups]
+
+    # Stage 2: the k groups of smallest minima; their rows' distances; the k nearest.
+    kg = min(k, ngroups)
+    if kg < ngroups:
+        gid = jax.lax.top_k(-gmin, kg)[1]
+    else:
+        gid = jnp.broadcast_to(jnp.arange(ngroups, dtype=jnp.int32), (B, ngroups))
+    rows = (gid[:, :, None] * g + jnp.arange(g, dtype=jnp.int32)).reshape(B, kg * g)
+    cand = mq[gid].reshape(B, kg * g, nq)
+    d2c = dist2([cand[..., j] for j in range(nq)], rows, mv.reshape(-1)[rows])
+    neg, pos = jax.lax.top_k(-d2c, k)
+    d2, idx = -neg, jnp.take_along_axis(rows, pos, axis=1)
+
     radius = jnp.asarray(radius, q.dtype)
     mask = jnp.isfinite(d2) & (d2 <= radius**2)
     idx = jnp.where(mask, idx, -1)
