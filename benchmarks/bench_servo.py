@@ -7,8 +7,15 @@ outliers), gates the readings, Broyden-updates Ĵ and steps q. The horizon is fi
 rollouts still measure), so a cell is B·T steps. Trajectories are kept (``Trace``), as ``run``
 does. Each cell: one warm-up call (compilation), then the median of ``--repeats`` timed calls.
 
+What bounds the figure: with ``--breakdown`` each cell also times the same rollout with a
+stand-in linear camera ``y = y0 + J0 (q − q0)`` (the controller's own cost: gating, Broyden,
+the damped solve, waypoint logic, the trace) and ``World.observe`` alone on B configurations
+(the camera: kinematics, projection, 12 rays, noise and outliers); ``camera_share`` is
+``1 − controller_s / seconds``.
+
     python benchmarks/bench_servo.py            # B = 1 ... 1e5, T = 300
     python benchmarks/bench_servo.py --quick    # B = 1 ... 1e3, 1 repeat
+    python benchmarks/bench_servo.py --breakdown
 """
 
 from __future__ import annotations
@@ -43,20 +50,33 @@ def _time(fn, repeats: int) -> tuple[float, float]:
     return float(np.median(times)), first
 
 
-def run(sizes, T: int, repeats: int, seed: int, scene_path: str):
+def run(sizes, T: int, repeats: int, seed: int, scene_path: str, breakdown: bool = False):
     scene = load_scene(scene_path)
     world = World(scene, 0.5, 0.2)
     obs = world.observer()
     settings = servo.ServoSettings(noise_px=0.5)
     ps, pJ = jax.jit(lambda k: servo.direct_start(k, obs, scene.spec, scene.start_q, scene.goal_q))(jax.random.PRNGKey(seed))
     f = servo.make_rollout(obs, scene.spec, settings, T, record=True, shared_plan=True)
+    q_start = jnp.asarray(scene.start_q, jnp.float32)[None]
+    y0, J0 = world.features(q_start)[0], world.jacobian(q_start)[0]
+    linear = lambda key, q: y0[None] + (q - q_start) @ J0.T  # stand-in camera: the controller's own cost
+    f_lin = servo.make_rollout(linear, scene.spec, settings, T, record=True, shared_plan=True) if breakdown else None
     rows = []
     for B in sizes:
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + B))
         q0 = jnp.tile(jnp.asarray(scene.start_q, jnp.float32), (B, 1))
         t, first = _time(lambda: f(keys, q0, ps, pJ, jnp.int32(2)), repeats)
-        rows.append(dict(B=B, T=T, seconds=t, compile_and_first_s=first, steps_per_s=B * T / t, seed=seed))
-        print(f"{B:>9d} {T:>5d} {t:>11.3f} {B * T / t:>14.3e} {first:>10.1f}", flush=True)
+        row = dict(B=B, T=T, seconds=t, compile_and_first_s=first, steps_per_s=B * T / t, seed=seed)
+        line = f"{B:>9d} {T:>5d} {t:>11.3f} {B * T / t:>14.3e} {first:>10.1f}"
+        if breakdown:
+            t_lin, _ = _time(lambda: f_lin(keys, q0, ps, pJ, jnp.int32(2)), repeats)
+            qs = jax.random.uniform(jax.random.PRNGKey(seed), (B, scene.spec.nq), minval=-0.2, maxval=0.2) + q0
+            t_obs, _ = _time(lambda: world.observe(jax.random.PRNGKey(seed), qs).y, repeats)
+            row.update(controller_s=t_lin, controller_steps_per_s=B * T / t_lin, observe_configs_per_s=B / t_obs,
+                       camera_share=1.0 - t_lin / t)
+            line += f" {B * T / t_lin:>14.3e} {B / t_obs:>14.3e} {1.0 - t_lin / t:>7.0%}"
+        rows.append(row)
+        print(line, flush=True)
     return rows
 
 
@@ -69,6 +89,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scene", default=os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/bench_servo[_<device>].json)")
+    p.add_argument("--breakdown", action="store_true", help="also time the controller alone and World.observe alone")
     a = p.parse_args(argv)
     sizes = a.sizes or ([1, 10, 100, 1_000] if a.quick else [1, 10, 100, 1_000, 10_000, 100_000])
     repeats = a.repeats or (1 if a.quick else 3)
@@ -78,8 +99,9 @@ def main(argv=None):
     out = a.out or os.path.join(ROOT, "benchmarks", "results", f"bench_servo{suffix}.json")
     print(f"device {device} x{jax.device_count()}, jax {jax.__version__}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
           f"load average {os.getloadavg()[0]:.1f}")
-    print(f"{'B':>9} {'T':>5} {'s/call':>11} {'steps/s':>14} {'first_s':>10}")
-    rows = run(sizes, a.T, repeats, a.seed, a.scene)
+    head = f"{'B':>9} {'T':>5} {'s/call':>11} {'steps/s':>14} {'first_s':>10}"
+    print(head + (f" {'ctrl steps/s':>14} {'observe cfg/s':>14} {'camera':>7}" if a.breakdown else ""))
+    rows = run(sizes, a.T, repeats, a.seed, a.scene, a.breakdown)
     result = dict(
         benchmark="bench_servo", date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         device=device, device_count=jax.device_count(), jax=jax.__version__, cpus=os.cpu_count(),

@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from vmrrt.geometry import signed_distance
-from vmrrt.servo import Stop
+from vmrrt.servo import _TRACES, Stop
+from vmrrt.world import scene_key
 
 SUCCESS_PX = 2.0  # largest per-point true final error of a success, px
 CHUNK = 4096  # configurations per ground-truth call: one compilation per world, whatever B and T
@@ -91,9 +91,18 @@ class Grades:
     hidden: np.ndarray
 
 
-@functools.lru_cache(maxsize=16)
+_TRUTH: dict = {}
+
+
 def _truth_fn(world):
-    """One program per world: true features (N, ny), hidden points (N, npts), occlusion margin (N,)."""
+    """One program per scene (``scene_key``): true features (N, ny), hidden points (N, npts), occlusion margin (N,)."""
+    key = scene_key(world.scene)
+    if key not in _TRUTH:
+        _TRUTH[key] = _make_truth_fn(world)
+    return _TRUTH[key]
+
+
+def _make_truth_fn(world):
     nt, nob = world.spec.ntarget, world.spec.nobstacle
 
     def margin(y):
@@ -101,6 +110,7 @@ def _truth_fn(world):
         return signed_distance(p[:nt], p[nt:]) if nob else jnp.asarray(jnp.inf, y.dtype)
 
     def truth(q):
+        _TRACES["truth"] += 1
         y = world.features(q)
         return y, world.occlusion(q)[0], jax.vmap(margin)(y)
 

@@ -11,8 +11,9 @@ exploratory motions per rollout, ``failure_reason`` None.
 
 Rollout ``i`` of ``run(seed=s)`` measures with key ``PRNGKey(s + i)``, so ``run(seed=s, rollouts=R)``
 runs exactly the rollouts of seeds ``s … s + R − 1``; the planner (when planning) uses ``seed``.
-Compiled functions and worlds are cached per (scene, noise, outliers, settings, horizon): calls
-of one shape never recompile.
+Compiled functions and worlds are cached per (scene, noise, outliers, settings, horizon), the scene
+by its content (``vmrrt.world.scene_key``: file and compiled model), so repeated calls in one process,
+with a path or with a scene loaded again, never recompile for one shape.
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ import numpy as np
 
 from vmrrt.grade import Grades, Outcome, grade
 from vmrrt.scene import Scene, load_scene
-from vmrrt.servo import Rollout, ServoSettings, direct_start, make_rollout, pad_plan
-from vmrrt.world import World
+from vmrrt.servo import _TRACES, Rollout, ServoSettings, direct_start, make_rollout, pad_plan
+from vmrrt.world import World, scene_key
 
 PLAN_FIELDS = ("scene", "seed", "solved", "plan_time_s", "waypoints", "path_q", "path_s", "min_fov_margin_px",
                "min_occlusion_margin_px", "measurements", "outliers_detected", "exploratory_motions", "failure_reason")
@@ -126,14 +127,40 @@ def _finite(x) -> float | None:
     return x if np.isfinite(x) else None
 
 
-@functools.lru_cache(maxsize=16)
-def _world(scene: Scene, noise_px: float, outlier_ratio: float) -> World:
-    return World(scene, noise_px, outlier_ratio)
+class _LRU:
+    """A small least-recently-used cache of compiled functions and worlds, keyed on the scene's content."""
+
+    def __init__(self, maxsize: int):
+        self.maxsize, self.items = maxsize, collections.OrderedDict()
+
+    def get(self, key, make):
+        if key in self.items:
+            self.items.move_to_end(key)
+            return self.items[key]
+        value = self.items[key] = make()
+        if len(self.items) > self.maxsize:
+            self.items.popitem(last=False)
+        return value
+
+
+_WORLDS, _ROLLOUTS, _DIRECTS = _LRU(16), _LRU(32), _LRU(16)
+
+
+def _world_key(world: World) -> tuple:
+    """(scene key, noise, outlier ratio): what makes two worlds measure alike."""
+    return scene_key(world.scene), world.noise_px, world.outlier_ratio
 
 
 def world_for(scene, noise_px: float = 0.0, outlier_ratio: float = 0.0) -> World:
-    """The cached ``World`` ``run`` uses for a scene (``Scene`` or path), noise and outlier ratio."""
-    return _world(resolve_scene(scene), float(noise_px), float(outlier_ratio))
+    """The cached ``World`` ``run`` uses for a scene (``Scene`` or path), noise and outlier ratio.
+
+    Keyed on the scene's content (``vmrrt.world.scene_key``), not on the ``Scene`` object: a scene
+    loaded again gets the same world and so the same compiled rollouts.
+    """
+    sc = resolve_scene(scene)
+    World(sc, noise_px, outlier_ratio)  # validates noise and outliers before anything is cached
+    key = (scene_key(sc), float(noise_px), float(outlier_ratio))
+    return _WORLDS.get(key, lambda: World(sc, float(noise_px), float(outlier_ratio)))
 
 
 def direct_inputs(world: World, keys: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -142,24 +169,33 @@ def direct_inputs(world: World, keys: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 @functools.lru_cache(maxsize=16)
-def _scene(path: str) -> Scene:
+def _scene(path: str, mtime_ns: int) -> Scene:
     return load_scene(path)
 
 
-@functools.lru_cache(maxsize=32)
 def _rollout_fn(world: World, settings: ServoSettings, horizon: int, shared: bool):
-    return make_rollout(world.observer(), world.spec, settings, horizon, record=True, shared_plan=shared)
+    """The jitted rollout of (scene, noise, outliers, settings, horizon, shared plan), compiled once per process."""
+    return _ROLLOUTS.get((_world_key(world), settings, int(horizon), bool(shared)),
+                         lambda: make_rollout(world.observer(), world.spec, settings, horizon, record=True, shared_plan=shared))
 
 
-@functools.lru_cache(maxsize=16)
 def _direct_fn(world: World):
-    obs, scene = world.observer(), world.scene
+    """The jitted direct-baseline inputs of (scene, noise, outliers)."""
 
-    def one(key):
-        return direct_start(jax.random.fold_in(key, 1), obs, scene.spec, scene.start_q, scene.goal_q,
-                            delta=DIRECT_DELTA, repeats=DIRECT_REPEATS)
+    def make():
+        obs, scene = world.observer(), world.scene
 
-    return jax.jit(jax.vmap(one))
+        def one(key):
+            return direct_start(jax.random.fold_in(key, 1), obs, scene.spec, scene.start_q, scene.goal_q,
+                                delta=DIRECT_DELTA, repeats=DIRECT_REPEATS)
+
+        def batch(keys):
+            _TRACES["direct"] += 1
+            return jax.vmap(one)(keys)
+
+        return jax.jit(batch)
+
+    return _DIRECTS.get(_world_key(world), make)
 
 
 def resolve_scene(scene) -> Scene:
@@ -167,7 +203,8 @@ def resolve_scene(scene) -> Scene:
     if isinstance(scene, Scene):
         return scene
     if isinstance(scene, (str, os.PathLike)):
-        return _scene(os.path.abspath(os.fspath(scene)))
+        path = os.path.abspath(os.fspath(scene))
+        return _scene(path, os.stat(path).st_mtime_ns if os.path.exists(path) else -1)
     raise ValueError(f"scene must be a Scene or a path to an MJCF file, got {type(scene).__name__}")
 
 

@@ -215,9 +215,39 @@ def control(J: jax.Array, e: jax.Array, w: jax.Array, gain: float, damping: floa
     wf = w.astype(J.dtype)
     Jw = J * wf[:, None]
     e = jnp.where(w, e, 0.0)
-    G = Jw.T @ Jw
+    G = jnp.sum(Jw[:, :, None] * Jw[:, None, :], axis=0)  # JᵀWJ, as broadcast arithmetic (a dot per rollout does not fuse)
     mu = damping * jnp.trace(G) / nq + 1e-12
-    return -gain * jnp.linalg.solve(G + mu * jnp.eye(nq, dtype=J.dtype), Jw.T @ e)
+    return -gain * spd_solve(G + mu * jnp.eye(nq, dtype=J.dtype), jnp.sum(Jw * e[:, None], axis=0), mu)
+
+
+def spd_solve(A: jax.Array, b: jax.Array, floor) -> jax.Array:
+    """``A⁻¹ b`` for a small symmetric positive definite ``A`` by a Cholesky factorisation unrolled over its
+    (static) size: scalar arithmetic that XLA fuses across a vmapped batch, where a LAPACK call per
+    rollout does not.
+
+    Args:
+      A:     symmetric positive definite matrix, every eigenvalue >= ``floor``   (n, n)
+      b:     right-hand side                                                  (n,)
+      floor: lower bound on A's eigenvalues (the damping μ). Every Cholesky pivot is at least
+             that in exact arithmetic; pivots are clamped to it against rounding.
+
+    Returns:
+      x with A x = b                                                          (n,)
+    """
+    n = A.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = jnp.maximum(A[j, j] - sum((L[j][k] * L[j][k] for k in range(j)), 0.0), floor)
+        L[j][j] = jnp.sqrt(d)
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), 0.0)) / L[j][j]
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum((L[i][k] * y[k] for k in range(i)), 0.0)) / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), 0.0)) / L[i][i]
+    return jnp.stack(x)
 
 
 def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: ServoState, y: jax.Array):
@@ -443,4 +473,4 @@ def direct_start(key, observer: Observer, spec: Spec, q0, q_goal, *, delta: floa
 
 
 __all__ = ["Rollout", "ServoSettings", "ServoState", "Stop", "Trace", "control", "direct_start", "init_state",
-           "make_rollout", "median_observer", "pad_plan", "rollout", "step", "teach"]
+           "make_rollout", "median_observer", "pad_plan", "rollout", "spd_solve", "step", "teach"]

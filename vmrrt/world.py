@@ -17,6 +17,9 @@ inside a trace (``jit``, ``scan``), it runs on the traced batch as it is.
 from __future__ import annotations
 
 import functools
+import hashlib
+import os
+import weakref
 from typing import Callable
 
 import jax
@@ -228,9 +231,32 @@ def _ray_sets(scene: Scene, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(occl, np.int64), np.asarray(vis, np.int64)
 
 
-@functools.lru_cache(maxsize=32)
+_SCENE_KEYS: "weakref.WeakKeyDictionary[Scene, tuple]" = weakref.WeakKeyDictionary()
+_CAMERAS: dict = {}
+
+
+def scene_key(scene: Scene) -> tuple:
+    """What makes two scenes the same world: the file and a digest of the compiled model and default qpos.
+
+    Compiled functions are cached on it, so a scene loaded twice (two ``Scene`` objects of one
+    file) shares them; an edited file gets new ones.
+    """
+    key = _SCENE_KEYS.get(scene)
+    if key is None:
+        m = scene.model
+        buf = np.empty(mujoco.mj_sizeModel(m), np.uint8)
+        mujoco.mj_saveModel(m, None, buf)
+        digest = hashlib.sha1(buf.tobytes())
+        digest.update(np.asarray(scene.qpos_default, np.float64).tobytes())
+        key = _SCENE_KEYS[scene] = (os.path.abspath(scene.path), digest.hexdigest())
+    return key
+
+
 def _camera(scene: Scene) -> _Camera:
-    return _Camera(scene)
+    key = scene_key(scene)
+    if key not in _CAMERAS:
+        _CAMERAS[key] = _Camera(scene)
+    return _CAMERAS[key]
 
 
 class World:
