@@ -130,7 +130,7 @@ def _full_range(scene, n, seed):
 @pytest.mark.parametrize("path", [FLAGSHIP, FREE])
 def test_reduced_kinematics_and_rays_match_mjx(path):
     """vmrrt._mjx.Chain and Rays (what the world computes) against mjx.kinematics + camlight + mjx.ray."""
-    from vmrrt._mjx import Chain, Rays, mjx, ray_geoms
+    from vmrrt._mjx import Chain, Rays, mjx, quat_mat, ray_geoms
     scene = load_scene(path)
     cam, m = World(scene)._cam, scene.model
     mm = mjx.put_model(m, impl="jax")
@@ -154,7 +154,6 @@ def test_reduced_kinematics_and_rays_match_mjx(path):
         gmat = jnp.stack([jnp.asarray(f[1], q.dtype) for f in frames])
         return jnp.stack(pos), jnp.asarray(rot, q.dtype), jnp.stack(world, -1), gpos, gmat, dist, gid
 
-    from vmrrt._mjx import quat_mat
     q = np.concatenate([_full_range(scene, 400, 8), around(scene, 100, seed=9)])
     a = [np.asarray(x) for x in jax.jit(jax.vmap(ref))(q)]
     b = [np.asarray(x) for x in jax.jit(jax.vmap(mine))(q)]

@@ -159,18 +159,23 @@ class _Camera:
         pick, swap = coin[:npts] & visible, coin[npts:]
         noisy = uv + noise_px * noise
         vis = visible.astype(jnp.int32)
-        n_vis = jnp.sum(vis)
-        rank = jnp.asarray(np.tril(np.ones((npts, npts), np.int32))) @ vis - 1  # rank among the delivered points
+        n_vis, ranks = 0, []
+        for i in range(npts):                              # prefix count, unrolled (elementwise under vmap)
+            n_vis = n_vis + vis[i]
+            ranks.append(n_vis - 1)
+        rank = jnp.stack(ranks)                            # rank of each delivered point among the delivered
         row = (u_row < outlier_ratio) & (n_vis > 0)
         forced = visible & (rank == _choose(u_force, n_vis))
         pick = jnp.where(jnp.any(pick), pick, forced) & row
         count = n_vis - vis                                # delivered points other than this one
         k = _choose(u_partner, count)
         k = k + (visible & (k >= rank)).astype(jnp.int32)  # skip the point itself
-        partner = jnp.argmax(visible[None, :] & (rank[None, :] == k[:, None]), axis=1)
+        swapped = jnp.zeros_like(noisy)
+        for j in range(npts):                              # the partner's reading: delivered point of rank k
+            swapped = jnp.where((visible[j] & (rank[j] == k))[:, None], noisy[j][None, :], swapped)
         swap = swap & (count > 0)
         pixel = u_pix * self._size.astype(uv.dtype)
-        bad = jnp.where(swap[:, None], noisy[partner], pixel)
+        bad = jnp.where(swap[:, None], swapped, pixel)
         y = jnp.where(pick[:, None], bad, noisy)
         y = jnp.where(visible[:, None], y, jnp.nan)
         return y.reshape(-1), pick, jnp.any(pick)
