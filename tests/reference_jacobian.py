@@ -61,7 +61,7 @@ def _weight(estimator, u):
     return 1.0
 
 
-def reference_fit(estimator, dq, y, valid, subsets=None, n_iter=8, n_rescale=3, min_scale=1e-3, n_score=16):
+def reference_fit(estimator, dq, y, valid, subsets=None, n_iter=8, n_rescale=3, min_scale=0.5, n_score=16):
     """Float64 loop reference of ``vmrrt.jacobian.fit``.
 
     Returns a dict: J (ny, nq), y0 (ny,), weights (K, npts), scale (npts,), point_ok (npts,).

@@ -10,6 +10,7 @@ import pytest
 from reference_jacobian import NQ, NY, corrupt, synthetic_features
 from vmrrt import estimate as est_mod
 from vmrrt.estimate import estimate_jacobians, estimate_one
+from vmrrt.jacobian import MIN_SCALE_PX
 from vmrrt.memory import Memory
 
 K = 32
@@ -149,6 +150,7 @@ def standard(flagship, world):
     qq = center + _ball(rng, N_QUERIES, nq, 0.08)
     qa = np.concatenate([qm, qq]).astype(np.float32)
     data = {"clean": np.asarray(clean.observe(jax.random.key(1), qa).y)}
+    data[0.0] = np.asarray(World(scene, noise_px=NOISE).observe(jax.random.key(9), qa).y)  # noise, no outliers
     for i, ratio in enumerate(LEVELS):
         noisy = World(scene, noise_px=NOISE, outlier_ratio=ratio)
         data[ratio] = np.asarray(noisy.observe(jax.random.key(2 + i), qa).y)
@@ -207,3 +209,16 @@ def test_outlier_labels_precision_and_recall(standard):
               f"({truly.sum()} truly corrupted, {np.sum(~labelled)} unlabelled of {len(y)})")
         assert truly.sum() >= 20
         assert precision >= bound and recall >= bound, level
+
+
+def test_no_false_outliers_without_outliers(standard):
+    """0 % outliers, noise 0 and 0.5 px: the scale floor (``MIN_SCALE_PX``) keeps readings of
+    points with few neighbours per parameter, where the MAD collapses, from being labelled."""
+    for level in ("clean", 0.0):
+        _, _, _, e = _errors(standard, "tukey", level)
+        labelled, outlier = np.asarray(e.labelled), np.asarray(e.outlier)
+        rate = np.sum(outlier) / max(np.sum(labelled), 1)
+        print(f"\n{level} (0 % outliers): {np.sum(outlier)} of {np.sum(labelled)} labelled readings called outliers")
+        assert np.sum(labelled) >= 200
+        assert rate <= 0.01, level
+        assert np.all(np.asarray(e.scale)[np.asarray(e.point_ok)] >= MIN_SCALE_PX)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from reference_jacobian import NQ, NY, corrupt, reference_broyden, reference_fit, synthetic_features
-from vmrrt.jacobian import broyden, fit, fit_huber, fit_ls, fit_tukey, subset_indices
+from vmrrt.jacobian import MIN_SCALE_PX, broyden, fit, fit_huber, fit_ls, fit_tukey, subset_indices
 
 K = 32
 _REF_TOL = 2e-3  # relative: float32 normal equations vs float64 solves on unit-scaled offsets
@@ -77,6 +77,16 @@ def test_noise_free_recovers_true_jacobian(estimator):
         q0, dq, y, _ = neighbourhood(seed, 0.0, noise=0.0)
         f = _fit[estimator](jax.random.key(0), dq, y, np.ones(K, bool))
         assert relerr(f.J, np.asarray(_true_J(jnp.asarray(q0, jnp.float32)))) < _NOISEFREE_TOL
+
+
+def test_scale_floor_with_few_neighbours_per_parameter():
+    # 8 neighbours for 5 parameters, noise-free: the MAD of an interpolating fit is ~0; the floor holds.
+    q0, dq, y, _ = neighbourhood(5, 0.0, noise=0.0, k=8)
+    f = _fit["tukey"](jax.random.key(0), dq, y, np.ones(8, bool))
+    np.testing.assert_allclose(f.scale, MIN_SCALE_PX)
+    assert np.all(np.asarray(f.weights) > 0.9)  # curvature residuals are not down-weighted as outliers
+    f = jax.jit(functools.partial(fit, estimator="tukey", min_scale=1e-3))(jax.random.key(0), dq, y, np.ones(8, bool))
+    assert np.all(np.asarray(f.scale) < 0.1)  # without it, the scale collapses
 
 
 def test_tukey_survives_40_percent_outliers_ls_does_not():

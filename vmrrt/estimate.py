@@ -15,7 +15,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from vmrrt.jacobian import ESTIMATORS, N_SCORE, fit
+from vmrrt.jacobian import ESTIMATORS, MIN_SCALE_PX, N_SCORE, fit
 from vmrrt.memory import Memory, knn
 
 OUTLIER_THRESHOLD = 5.0  # standardised residual (pixel distance / scale) above which a reading is an outlier
@@ -61,7 +61,7 @@ class Estimate:
 
 
 def estimate_one(key, memory: Memory, q0, y0, nb_idx, nb_mask, threshold, max_cond, *, estimator, n_subsets, n_iter,
-                 n_score=N_SCORE):
+                 n_score=N_SCORE, min_scale=MIN_SCALE_PX):
     """Fit of one query's neighbourhood and the label of its reading ``y0`` (NaN: none).
 
     Unbatched kernel (``q0`` (nq,), ``y0`` (ny,), ``nb_idx``/``nb_mask`` (k,)); returns
@@ -70,7 +70,7 @@ def estimate_one(key, memory: Memory, q0, y0, nb_idx, nb_mask, threshold, max_co
     rows = jnp.maximum(nb_idx, 0)
     f = fit(
         key, memory.q[rows] - q0, memory.y[rows], nb_mask,
-        estimator=estimator, n_subsets=n_subsets, n_iter=n_iter, n_score=n_score,
+        estimator=estimator, n_subsets=n_subsets, n_iter=n_iter, n_score=n_score, min_scale=min_scale,
     )
     npts = memory.npts
     y_pred = jnp.where(jnp.repeat(f.point_ok, 2), f.y0, jnp.nan)
@@ -92,7 +92,7 @@ def estimate_one(key, memory: Memory, q0, y0, nb_idx, nb_mask, threshold, max_co
 def _compiled(k: int, estimator: str, n_subsets: int, n_iter: int, query_chunk: int, memory_chunk, n_score: int = N_SCORE):
     kernel = functools.partial(estimate_one, estimator=estimator, n_subsets=n_subsets, n_iter=n_iter, n_score=n_score)
 
-    def run(memory, q, y, exclude, key, radius, threshold, max_cond):
+    def run(memory, q, y, exclude, key, radius, threshold, max_cond, min_scale):
         B = q.shape[0]
         bc = min(query_chunk, B)
         nblk = -(-B // bc)
@@ -106,9 +106,9 @@ def _compiled(k: int, estimator: str, n_subsets: int, n_iter: int, query_chunk: 
         def block(args):
             qb, yb, eb, kb = args
             nb = knn(memory, qb, k, radius, eb, chunk=memory_chunk)
-            out = jax.vmap(kernel, in_axes=(0, None, 0, 0, 0, 0, None, None))(
-                kb, memory, qb, yb, nb.idx, nb.mask, threshold, max_cond
-            )
+            out = jax.vmap(
+                lambda *a: kernel(*a[:-1], min_scale=a[-1]), in_axes=(0, None, 0, 0, 0, 0, None, None, None)
+            )(kb, memory, qb, yb, nb.idx, nb.mask, threshold, max_cond, min_scale)
             out.update(
                 neighbor_idx=nb.idx, neighbor_dist=nb.dist, point_count=nb.point_count,
                 n_neighbors=nb.mask.sum(1).astype(jnp.int32),
@@ -134,6 +134,7 @@ def estimate_jacobians(
     exclude: jax.Array | None = None,
     threshold: float = OUTLIER_THRESHOLD,
     max_cond: float = MAX_COND,
+    min_scale: float = MIN_SCALE_PX,
     n_subsets: int = 16,
     n_iter: int = 8,
     n_score: int = N_SCORE,
@@ -155,10 +156,13 @@ def estimate_jacobians(
       exclude:     memory row to leave out per query, e.g. the query's own, -1: none (B,)
       threshold:   standardised residual above which a reading is an outlier
       max_cond:    condition number above which a neighbourhood is degenerate
+      min_scale:   floor of the robust residual scale, pixels (``vmrrt.jacobian.MIN_SCALE_PX``):
+                   a reading is an outlier only beyond ``threshold * max(scale, min_scale)``
+      n_score:     nearest valid neighbours whose median residual scores a minimal subset
       n_subsets:   random minimal subsets of the high-breakdown start
       n_iter:      IRLS iterations
       query_chunk: queries processed together (bounds device memory)
-      memory_chunk: memory rows per kNN scan step
+      memory_chunk: memory rows per kNN stage-1 step (None: all at once; see ``vmrrt.memory.knn``)
 
     Returns:
       ``Estimate``.
@@ -193,7 +197,10 @@ def estimate_jacobians(
     key = jax.random.key(0) if key is None else key
     run = _compiled(int(k), estimator, int(n_subsets), int(n_iter), int(query_chunk),
                     None if memory_chunk is None else int(memory_chunk), int(n_score))
-    return run(memory, q, y, exclude, key, jnp.float32(radius), jnp.float32(threshold), jnp.float32(max_cond))
+    if not min_scale > 0:
+        raise ValueError(f"min_scale must be > 0, got {min_scale}")
+    return run(memory, q, y, exclude, key, jnp.float32(radius), jnp.float32(threshold), jnp.float32(max_cond),
+               jnp.float32(min_scale))
 
 
 __all__ = ["Estimate", "MAX_COND", "OUTLIER_THRESHOLD", "estimate_jacobians", "estimate_one"]

@@ -25,6 +25,12 @@ HUBER_C = 2.0  # pixel-distance residual in units of the scale; ~95% efficiency 
 TUKEY_C = 4.685  # Tukey biweight cut-off in units of the scale
 RAYLEIGH_MEDIAN = 1.1774100225154747  # median of |r|/sigma for a 2-D Gaussian residual (sqrt(2 ln 2))
 N_SCORE = 16  # neighbours whose median residual scores a minimal subset (the nearest valid ones)
+# Floor of the robust residual scale, pixels. Image measurements are not more precise than about
+# half a pixel (tracking, quantisation), and with few neighbours per parameter (n - m small) or
+# nearly noise-free data the MAD collapses towards 0 (the fit interpolates), which would make the
+# curvature of the true map and sub-pixel noise look like outliers. With the floor a reading is
+# flagged only when it lies more than threshold * 0.5 px (2.5 px at the default 5) off the fit.
+MIN_SCALE_PX = 0.5
 
 
 # ----------------------------------------------------------------------------------- Broyden
@@ -153,7 +159,7 @@ def fit(
     n_iter: int = 8,
     n_rescale: int = 3,
     n_score: int = N_SCORE,
-    min_scale: float = 1e-3,
+    min_scale: float = MIN_SCALE_PX,
 ) -> Fit:
     """Fits ``y ≈ y0 + J dq`` to one neighbourhood by LS, or Huber / Tukey IRLS.
 
@@ -172,7 +178,7 @@ def fit(
       n_subsets: random minimal subsets tried for the high-breakdown start
       n_iter:    IRLS iterations
       n_rescale: IRLS iterations that re-estimate the scale
-      min_scale: floor of the residual scale, pixels (noise-free data)
+      min_scale: floor of the residual scale, pixels (``MIN_SCALE_PX``: see there)
 
     Returns:
       ``Fit``; batch over neighbourhoods with ``jax.vmap``.
