@@ -164,7 +164,8 @@ def fit(
     """Fits ``y ≈ y0 + J dq`` to one neighbourhood by LS, or Huber / Tukey IRLS.
 
     Huber and Tukey start from the best of ``n_subsets`` random minimal subsets (``nq + 1``
-    neighbours with a valid reading, drawn per point) by median residual (LMedS), then run
+    neighbours with a valid reading, drawn per point) by median residual (LMedS) over the
+    point's first ``n_score`` valid neighbours (the nearest, in the batched entry point), then run
     ``n_iter`` IRLS steps; the first ``n_rescale`` take a fresh MAD scale of the residual norms,
     the later ones keep it (an M-step with fixed scale is cheaper and converges). LS weighs every
     valid reading equally. Invalid readings (NaN, or ``valid`` False) never enter a fit.
@@ -178,6 +179,7 @@ def fit(
       n_subsets: random minimal subsets tried for the high-breakdown start
       n_iter:    IRLS iterations
       n_rescale: IRLS iterations that re-estimate the scale
+      n_score:   valid neighbours (the first ones) whose median residual scores a subset
       min_scale: floor of the residual scale, pixels (``MIN_SCALE_PX``: see there)
 
     Returns:

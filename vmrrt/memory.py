@@ -4,13 +4,17 @@ The memory keeps what the observer delivered, NaN readings included (masked, nev
 imputed). Its arrays have a fixed capacity, so appending never changes shapes and never
 recompiles the kernels that read it.
 
-kNN is chunked brute force: ``O(B · capacity · nq)`` distance work, a running top-k merge
-per chunk, and ``O(B · chunk)`` memory. It serves 1e3–1e6 samples, but its cost grows with
-the capacity, not with the neighbourhood: on one H100 the whole Tukey estimate falls from
-~4e5/s at memory 1e4 to ~1e5/s at 1e5 (kNN-bound), and a 1e6 memory would be ~1e4/s. Past
-~1e5 samples, a spatial index over the filled samples would replace it: a uniform grid in
-joint space with cells of the kNN radius (fixed-size cell lists, so shapes stay static),
-or a k-d tree rebuilt on the host as the memory grows.
+kNN is an exact two-stage brute force (``knn``): one fused pass computes every query-row
+distance but keeps only the minimum of each group of ``g ≈ sqrt(capacity / k)`` consecutive
+rows, then ``top_k`` picks the ``k`` groups of smallest minima (they hold the ``k`` nearest
+rows) and the ``k`` nearest of their ``k · g`` rows. Distance work stays ``O(B · capacity ·
+nq)`` but selection falls to ``O(B · (capacity / g + k · g))`` and memory to
+``O(B · capacity / g)``. It serves 1e3–1e6 samples; its cost still grows with the capacity,
+not the neighbourhood (on this 2-core CPU, 4096 queries take ~0.1 s at 1e4 samples and
+~0.25 s at 1e5 under load). Past ~1e5–1e6 samples a spatial index over the filled samples
+would replace stage 1: a uniform grid in joint space with cells of the kNN radius
+(fixed-size cell lists, so shapes stay static), or a k-d tree rebuilt on the host as the
+memory grows.
 """
 
 from __future__ import annotations
