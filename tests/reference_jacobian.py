@@ -77,6 +77,9 @@ def reference_fit(estimator, dq, y, valid, subsets=None, n_iter=8, n_rescale=3, 
     scale = np.full(npts, min_scale)
     point_ok = np.zeros(npts, bool)
     X = np.concatenate([np.ones((K, 1)), dq], axis=1)
+    nbr = valid & np.all(np.isfinite(dq), axis=1)
+    rms = np.sqrt(np.sum(np.where(nbr[:, None], dq, 0.0) ** 2) / max(nbr.sum() * nq, 1)) + 1e-12
+    X_unit = np.concatenate([np.ones((K, 1)), np.where(nbr[:, None], dq, 0.0) / rms], axis=1)  # as the fit scales it
     for p in range(npts):
         Y = y[:, 2 * p : 2 * p + 2]
         rows = [k for k in range(K) if valid[k] and np.all(np.isfinite(Y[k])) and np.all(np.isfinite(dq[k]))]
@@ -102,13 +105,17 @@ def reference_fit(estimator, dq, y, valid, subsets=None, n_iter=8, n_rescale=3, 
             best, theta = np.inf, None
             for s in range(subsets.shape[0]):
                 sub = [int(k) for k in subsets[s, p]]
-                try:
-                    th = np.linalg.solve(X[sub], Y[sub])
-                except np.linalg.LinAlgError:
+                G = X_unit[sub].T @ X_unit[sub]
+                G = G + (1e-6 * np.trace(G) / len(G) + 1e-9) * np.eye(len(G))
+                d = np.diag(np.linalg.cholesky(G))
+                if np.min(d * d / np.maximum(np.diag(G), np.trace(G) / len(G))) < 1e-4:  # degenerate subset (repeated or collinear configurations)
                     continue
+                th = np.linalg.solve(X[sub], Y[sub])
                 score = np.median(resid(th)[:n_score])  # the first n_score valid neighbours
                 if score < best:
                     best, theta = score, th
+            if theta is None:  # every subset degenerate: the least-squares start
+                theta = solve(np.ones(n))
             sc = 1.0
             for it in range(n_iter):
                 r = resid(theta)

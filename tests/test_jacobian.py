@@ -251,3 +251,21 @@ def test_broyden_tracks_the_jacobian_along_paths():
     line = 0.05 * np.linspace(-1, 1, 21)[:, None] * d
     J, Jt = _track(line, J0 * 0.5, 20)
     assert np.linalg.norm((J - Jt) @ d) / np.linalg.norm(Jt @ d) <= 1e-2
+
+
+def test_repeated_configurations_do_not_start_a_degenerate_fit():
+    """A keyframe's neighbourhood: 6 readings at the keyframe itself (teaching), an exploration cross at
+    +-0.02 rad and two farther samples. Minimal subsets with repeated configurations fit their own
+    members exactly; they must never win the robust start."""
+    rng = np.random.default_rng(0)
+    Jt = rng.normal(size=(NY, NQ)) * 500.0
+    dq = np.concatenate([np.zeros((6, NQ)), 0.02 * np.eye(NQ), -0.02 * np.eye(NQ), rng.normal(size=(2, NQ)) * 0.06])
+    errs = []
+    for seed in range(8):
+        y = dq @ Jt.T + 300.0 + 0.5 * np.random.default_rng(seed).normal(size=(len(dq), NY))
+        f = fit_tukey(jax.random.key(seed), jnp.asarray(dq, jnp.float32), jnp.asarray(y, jnp.float32),
+                      jnp.ones(len(dq), bool))
+        ls = fit_ls(jnp.asarray(dq, jnp.float32), jnp.asarray(y, jnp.float32), jnp.ones(len(dq), bool))
+        errs.append((relerr(f.J, Jt), relerr(ls.J, Jt)))
+    # 0.5 px noise over 0.02 rad motions: least squares itself is off by ~0.1 here; a degenerate start by 0.6-11
+    assert all(t < 0.25 for t, _ in errs), errs

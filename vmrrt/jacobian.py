@@ -31,6 +31,7 @@ N_SCORE = 16  # neighbours whose median residual scores a minimal subset (the ne
 # curvature of the true map and sub-pixel noise look like outliers. With the floor a reading is
 # flagged only when it lies more than threshold * 0.5 px (2.5 px at the default 5) off the fit.
 MIN_SCALE_PX = 0.5
+MIN_SUBSET_PIVOT = 1e-4  # smallest relative Cholesky pivot of a minimal subset's design (else degenerate)
 
 
 # ----------------------------------------------------------------------------------- Broyden
@@ -226,7 +227,7 @@ def fit(
 
     theta = _wls(X, yp, w_valid)
     if estimator != "ls":
-        theta = _lmeds_start(key, X, yp, pvalid, n_subsets, n_score)
+        theta = _lmeds_start(key, X, yp, pvalid, n_subsets, n_score, theta)
         weight_fn = _huber if estimator == "huber" else _tukey
         mask = pvalid.T
 
@@ -328,18 +329,24 @@ def _residuals(X: jax.Array, ypt: jax.Array, theta: jax.Array) -> jax.Array:
     return jnp.sqrt(du * du + dv * dv)
 
 
-def _spd_solve(G: list, b: list) -> jax.Array:
+def _spd_solve(G: list, b: list, with_pivot: bool = False):
     """Solves ``G θ = b`` for small SPD ``G`` by unrolled Cholesky, over a batch of systems.
 
     ``G[i][j]`` (i >= j used) and ``b[i]`` (..., r) are lists of batch arrays (contiguous,
-    so every step is one fused elementwise op); returns θ (..., m, r).
+    so every step is one fused elementwise op); returns θ (..., m, r), and with ``with_pivot``
+    also the smallest relative pivot ``min_j d_j² / max(G_jj, tr(G) / m)`` (...,): about the squared
+    sine of the angle between a column of the design and the span of the columns before it, and ~0
+    for a column that (almost) vanishes: a degenerate design.
     """
     m = len(b)
     L = [[None] * m for _ in range(m)]
+    mean_diag = sum(G[i][i] for i in range(m)) / m
     for j in range(m):
         d = G[j][j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros_like(G[j][j]))
         d = jnp.sqrt(jnp.maximum(d, 1e-30))
         L[j][j] = d
+        ratio = d * d / jnp.maximum(jnp.maximum(G[j][j], mean_diag), 1e-30)
+        pivot = ratio if j == 0 else jnp.minimum(pivot, ratio)
         for i in range(j + 1, m):
             L[i][j] = (G[i][j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(d))) / d
     z = []
@@ -350,7 +357,7 @@ def _spd_solve(G: list, b: list) -> jax.Array:
     for i in reversed(range(m)):
         acc = z[i] - sum((L[k][i][..., None] * x[k] for k in range(i + 1, m)), jnp.zeros_like(z[i]))
         x[i] = acc / L[i][i][..., None]
-    return jnp.stack(x, axis=-2)
+    return (jnp.stack(x, axis=-2), pivot) if with_pivot else jnp.stack(x, axis=-2)
 
 
 def _ridge(G: list) -> list:
@@ -418,8 +425,9 @@ def subset_indices(key: jax.Array, pvalid: jax.Array, n_subsets: int, m: int) ->
     return jnp.take_along_axis(jnp.broadcast_to(perm, (n_subsets, npts, K)), pos, axis=-1)
 
 
-def _lmeds_start(key, X, yp, pvalid, n_subsets, n_score):
-    """Best of ``n_subsets`` exact fits to random minimal subsets, per point, by median residual.
+def _lmeds_start(key, X, yp, pvalid, n_subsets, n_score, fallback):
+    """Best of ``n_subsets`` exact fits to random minimal subsets, per point, by median residual
+    (``fallback`` (npts, m, 2) where every subset of a point is degenerate).
 
     The median is taken over the first ``n_score`` neighbours with a valid reading of the
     point (the nearest, when neighbours come nearest first), or all of them if fewer.
@@ -435,7 +443,7 @@ def _lmeds_start(key, X, yp, pvalid, n_subsets, n_score):
     Ys = [Yg[..., k, :] for k in range(m)]  # (S, npts, 2)
     G = [[sum(Xs[k][i] * Xs[k][j] for k in range(m)) if j <= i else None for j in range(m)] for i in range(m)]
     b = [sum(Xs[k][i][..., None] * Ys[k] for k in range(m)) for i in range(m)]
-    theta = _spd_solve(_ridge(G), b)  # (S, npts, m, 2)
+    theta, pivot = _spd_solve(_ridge(G), b, with_pivot=True)  # (S, npts, m, 2), (S, npts)
     if n_score >= K:
         r = _residuals(X, ypt, theta)  # (S, npts, K)
         score = _masked_median(r, jnp.broadcast_to(pvalid.T, r.shape))
@@ -444,8 +452,12 @@ def _lmeds_start(key, X, yp, pvalid, n_subsets, n_score):
         sel = perm[:, :n_score]  # (npts, n_score)
         r = _residuals(X[sel], ypt[pts[:, None], sel], theta)  # (S, npts, n_score)
         score = _masked_median(r, jnp.broadcast_to(jnp.arange(n_score) < n[:, None], r.shape))
+    # a degenerate subset (repeated or collinear configurations) fits its own members exactly and any
+    # neighbours at those configurations, so its median residual can be small: it never starts IRLS
+    score = jnp.where(pivot < MIN_SUBSET_PIVOT, jnp.inf, score)
     best = jnp.argmin(jnp.where(jnp.isfinite(score), score, jnp.inf), axis=0)  # (npts,)
-    return jnp.take_along_axis(theta, best[None, :, None, None], axis=0)[0]
+    start = jnp.take_along_axis(theta, best[None, :, None, None], axis=0)[0]
+    return jnp.where(jnp.any(jnp.isfinite(score), axis=0)[:, None, None], start, fallback)
 
 
 __all__ = ["ESTIMATORS", "Broyden", "BroydenState", "Fit", "broyden", "fit", "fit_huber", "fit_ls", "fit_tukey", "subset_indices"]

@@ -175,11 +175,8 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         return A.T @ jnp.linalg.solve(A @ A.T + lam * jnp.eye(4), e)
 
     def edges(qa, ya, Ja, qb, yb, Jb, p):
-        if hasattr(validity, "Thresholds"):  # check_edge(spec, ..., th, L, singular)
-            th = validity.Thresholds(p["margin_px"], p["margin_rad"], p["min_singular"], jnp.int32(3))
-            f = lambda *a: check_edge(spec, *a, th, L, True)  # noqa: E731
-        else:  # check_edge(spec, ..., margin_px, margin_rad, min_singular, L, singular)
-            f = lambda *a: check_edge(spec, *a, p["margin_px"], p["margin_rad"], p["min_singular"], L, True)  # noqa: E731
+        th = validity.Thresholds(p["margin_px"], p["margin_rad"], p["min_singular"], jnp.int32(3))
+        f = lambda *a: check_edge(spec, *a, th, L, True)  # noqa: E731
         return jax.vmap(f)(qa, ya, Ja, qb, yb, Jb)
 
     def run(memory, free_rows, tq, ty, tJ, tn, key, box_lo, box_hi, roots, slot_q, slot_forced, slot_which, p):
