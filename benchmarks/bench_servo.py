@@ -5,7 +5,8 @@ outliers), one shared 2-waypoint plan from the baseline's exploratory motions; e
 measures through ``World.observer()`` (MJX kinematics, camlight, ray-cast visibility, noise and
 outliers), gates the readings, Broyden-updates Ĵ and steps q. The horizon is fixed (done-masked
 rollouts still measure), so a cell is B·T steps. Trajectories are kept (``Trace``), as ``run``
-does. Each cell: one warm-up call (compilation), then the median of ``--repeats`` timed calls.
+does. Each cell: the rollout is compiled ahead of time (``compile_s``), then the median of
+``--repeats`` timed calls.
 
 What bounds the figure: with ``--breakdown`` each cell also times the same rollout with a
 stand-in linear camera ``y = y0 + J0 (q − q0)`` (the controller's own cost: gating, Broyden,
@@ -38,6 +39,19 @@ from vmrrt.world import World
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def _time_compiled(f, args, repeats: int) -> tuple[float, float]:
+    """(median seconds per call, compile seconds) of the jitted ``f`` on ``args``, compiled ahead of time."""
+    t0 = time.perf_counter()
+    compiled = f.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), compile_s
+
+
 def _time(fn, repeats: int) -> tuple[float, float]:
     t0 = time.perf_counter()
     jax.block_until_ready(fn())  # compile + warm up
@@ -65,11 +79,12 @@ def run(sizes, T: int, repeats: int, seed: int, scene_path: str, breakdown: bool
     for B in sizes:
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + B))
         q0 = jnp.tile(jnp.asarray(scene.start_q, jnp.float32), (B, 1))
-        t, first = _time(lambda: f(keys, q0, ps, pJ, jnp.int32(2)), repeats)
-        row = dict(B=B, T=T, seconds=t, compile_and_first_s=first, steps_per_s=B * T / t, seed=seed)
-        line = f"{B:>9d} {T:>5d} {t:>11.3f} {B * T / t:>14.3e} {first:>10.1f}"
+        args = (keys, q0, ps, pJ, jnp.int32(2))
+        t, compile_s = _time_compiled(f, args, repeats)
+        row = dict(B=B, T=T, seconds=t, compile_s=compile_s, steps_per_s=B * T / t, seed=seed)
+        line = f"{B:>9d} {T:>5d} {t:>11.3f} {B * T / t:>14.3e} {compile_s:>10.1f}"
         if breakdown:
-            t_lin, _ = _time(lambda: f_lin(keys, q0, ps, pJ, jnp.int32(2)), repeats)
+            t_lin, _ = _time_compiled(f_lin, args, repeats)
             qs = jax.random.uniform(jax.random.PRNGKey(seed), (B, scene.spec.nq), minval=-0.2, maxval=0.2) + q0
             t_obs, _ = _time(lambda: world.observe(jax.random.PRNGKey(seed), qs).y, repeats)
             row.update(controller_s=t_lin, controller_steps_per_s=B * T / t_lin, observe_configs_per_s=B / t_obs,
@@ -90,6 +105,7 @@ def main(argv=None):
     p.add_argument("--scene", default=os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/bench_servo[_<device>].json)")
     p.add_argument("--breakdown", action="store_true", help="also time the controller alone and World.observe alone")
+    p.add_argument("--label", default="", help="recorded with the results (e.g. the commit measured)")
     a = p.parse_args(argv)
     sizes = a.sizes or ([1, 10, 100, 1_000] if a.quick else [1, 10, 100, 1_000, 10_000, 100_000])
     repeats = a.repeats or (1 if a.quick else 3)
@@ -99,14 +115,16 @@ def main(argv=None):
     out = a.out or os.path.join(ROOT, "benchmarks", "results", f"bench_servo{suffix}.json")
     print(f"device {device} x{jax.device_count()}, jax {jax.__version__}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
           f"load average {os.getloadavg()[0]:.1f}")
-    head = f"{'B':>9} {'T':>5} {'s/call':>11} {'steps/s':>14} {'first_s':>10}"
+    head = f"{'B':>9} {'T':>5} {'s/call':>11} {'steps/s':>14} {'compile_s':>10}"
     print(head + (f" {'ctrl steps/s':>14} {'observe cfg/s':>14} {'camera':>7}" if a.breakdown else ""))
+    load_start = list(os.getloadavg())
     rows = run(sizes, a.T, repeats, a.seed, a.scene, a.breakdown)
     result = dict(
         benchmark="bench_servo", date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         device=device, device_count=jax.device_count(), jax=jax.__version__, cpus=os.cpu_count(),
         machine=platform.machine(), quick=a.quick, repeats=repeats, scene=os.path.basename(a.scene),
-        noise_px=0.5, outlier_ratio=0.2, load_average=list(os.getloadavg()), rows=rows,
+        noise_px=0.5, outlier_ratio=0.2, load_average_start=load_start, load_average=list(os.getloadavg()),
+        label=a.label, source=os.path.dirname(os.path.abspath(servo.__file__)), rows=rows,
     )
     os.makedirs(os.path.dirname(out), exist_ok=True)
     tmp = out + ".tmp"

@@ -51,7 +51,7 @@ def main():
     device = jax.devices()[0]
     out = {"benchmark": "world.observe", "scene": "wam_occlusion", "device": f"{device.platform}:{device.device_kind}",
            "host": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-           "rows": rows}
+           "load_average": list(os.getloadavg()), "source": os.path.dirname(os.path.abspath(vmrrt.__file__)), "rows": rows}
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     tmp = args.out + ".tmp"
     with open(tmp, "w") as fh:

@@ -181,10 +181,16 @@ class _Camera:
         return y.reshape(-1), pick, jnp.any(pick)
 
     def _observe_batch(self, key: jax.Array, q: jax.Array, noise_px, outlier_ratio) -> Observation:
-        uv, visible = jax.vmap(self._visible_one)(q)
         keys = jax.random.split(key, q.shape[0])
         corrupt = functools.partial(self._corrupt_one, noise_px=noise_px, outlier_ratio=outlier_ratio)
-        y, points, rows = jax.vmap(corrupt)(keys, uv, visible)
+        if q.shape[0] == 1:  # one configuration (the servo's call, batched outside by vmap): no inner batch of 1
+            uv, visible = self._visible_one(q[0])
+            out = corrupt(keys[0], uv, visible)
+            y, points, rows = (a[None] for a in out)
+            visible = visible[None]
+        else:
+            uv, visible = jax.vmap(self._visible_one)(q)
+            y, points, rows = jax.vmap(corrupt)(keys, uv, visible)
         return Observation(y=y, visible=visible, corrupted_points=points, corrupted=rows)
 
 
