@@ -364,7 +364,9 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     # roots: start (taught reading) and goal (taught target, obstacle predicted by the robust fit)
     ends_q = np.stack([start_q, goal_q])
     goal_y0 = np.concatenate([goal_s, np.full(spec.no, np.nan, np.float32)])
-    est = estimate_jacobians(dmem, ends_q, np.stack([start_y, goal_y0]), k=st.k, estimator=st.estimator,
+    # the roots' neighbourhoods hold every teaching reading at the keyframe itself (5 or more at one
+    # configuration): twice k neighbours keep the exploration around it in the fit
+    est = estimate_jacobians(dmem, ends_q, np.stack([start_y, goal_y0]), k=2 * st.k, estimator=st.estimator,
                              radius=st.fit_radius, key=k_init, n_subsets=st.n_subsets, n_iter=st.n_iter)
     J_ends = np.asarray(est.J)
     y_pred = np.asarray(est.y_pred)
