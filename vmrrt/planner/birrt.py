@@ -29,7 +29,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import time
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +38,7 @@ from vmrrt.estimate import estimate_jacobians, estimate_one
 from vmrrt.explore import explore
 from vmrrt.memory import Memory, knn
 from vmrrt.planner.plan import Plan
+from vmrrt.planner.problem import consensus
 from vmrrt.planner.settings import PlannerSettings
 from vmrrt.planner.shortcut import shortcut
 from vmrrt.planner.smooth import smooth
@@ -370,24 +370,13 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                              radius=st.fit_radius, key=k_init, n_subsets=st.n_subsets, n_iter=st.n_iter)
     J_ends = np.asarray(est.J)
     y_pred = np.asarray(est.y_pred)
-    # obstacle readings at the goal: the median of the readings taken there (teaching), else the robust fit
+    # obstacle readings at the goal: the consensus of the readings taken there (teaching), else the fit
     at_goal = mv[:count] & (np.linalg.norm(mq[:count] - goal_q, axis=1) < 1e-6)
     goal_o = y_pred[1, spec.ns:]
     if at_goal.sum() >= 3 and spec.nobstacle > 0:
-        o = my[:count][at_goal, spec.ns:].reshape(-1, spec.nobstacle, 2)
-        seen = np.all(np.isfinite(o), axis=-1)
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(o, axis=0)
-        med[seen.sum(0) * 2 <= len(o)] = np.nan
-        goal_o = med.reshape(-1)
+        goal_o = consensus(my[:count][at_goal, spec.ns:], int(at_goal.sum()), st.teach_agree_px)[0]
     goal_y = np.concatenate([goal_s, goal_o]).astype(np.float32)
-    # the roots' obstacle points: the robust fit of all readings around the keyframe where the point
-    # is seen there (a median of 5 taught readings is wrong when 3 of them are corrupted)
-    fit_o = y_pred[:, spec.ns:]
     ends_y = np.stack([start_y, goal_y])
-    ends_y[:, spec.ns:] = np.where(np.isfinite(ends_y[:, spec.ns:]) & np.isfinite(fit_o), fit_o, ends_y[:, spec.ns:])
-    start_y = ends_y[0]
     pv = check_points(spec, ends_q, ends_y, J=J_ends, margin_px=st.margin_px, margin_rad=st.margin_rad,
                       min_singular=st.min_singular)
     for i, name in enumerate(("start", "goal")):

@@ -86,14 +86,14 @@ def teach(key: jax.Array, observer: Observer, q, n: int = 5, pad_to: int | None 
         ys.append(y)
         for j, i in enumerate(todo):
             per[i].append(y[j * n:(j + 1) * n])
-        taught, agreed = zip(*(_consensus(np.concatenate(per[i]), n, agree_px) for i in range(m)))
+        taught, agreed = zip(*(consensus(np.concatenate(per[i]), n, agree_px) for i in range(m)))
         todo = np.array([i for i in range(m) if not agreed[i]], np.int64)
         if len(todo) == 0:
             break
     return np.stack(taught).astype(np.float32), np.concatenate(qs), np.concatenate(ys)
 
 
-def _consensus(y: np.ndarray, n: int, agree_px: float) -> tuple[np.ndarray, bool]:
+def consensus(y: np.ndarray, n: int, agree_px: float) -> tuple[np.ndarray, bool]:
     """Per point, the median of the largest group of agreeing readings (NaN where most readings miss it),
     and whether every seen point has a group of more than ``n / 2`` readings. ``y``: (r, ny).
 
@@ -156,7 +156,7 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
     k_teach, k_centres, k_explore = jax.random.split(key, 3)
     ends = np.stack([start_q, goal_q]).astype(np.float32)
     batch = st.explore_per_round * (2 * spec.nq + 1)  # the observer batch of every exploration call
-    med, tq, ty = teach(k_teach, observer, ends, st.teach_readings, pad_to=batch)
+    med, tq, ty = teach(k_teach, observer, ends, st.teach_readings, pad_to=batch, agree_px=st.teach_agree_px)
     if ty.shape[1] != spec.ny:
         raise ValueError(f"observer returned readings of width {ty.shape[1]}, the spec says ny={spec.ny}")
     for i, name in enumerate(("start", "goal")):
@@ -183,4 +183,4 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
                    goal_s=med[1, : spec.ns], memory=memory, measurements=n, exploratory_motions=len(ey))
 
 
-__all__ = ["Problem", "teach", "prefill_centres", "define"]
+__all__ = ["Problem", "teach", "consensus", "prefill_centres", "define"]

@@ -67,6 +67,7 @@ class PlannerSettings:
       prefill_centres:  exploration centres of the prefill (``vmrrt.planner.problem``) (static)
       prefill_spread:   standard deviation of prefill centres about the start-goal segment, rad
       teach_readings:   readings whose median teaches start and goal
+      teach_agree_px:   readings of a point within this distance agree (robust teaching), px
       memory_capacity:  rows of the planner's memory (static)
       tree_capacity:    nodes per tree (static)
 
@@ -125,6 +126,7 @@ class PlannerSettings:
     prefill_centres: int = 96
     prefill_spread: float = 0.3
     teach_readings: int = 5
+    teach_agree_px: float = 3.0
     memory_capacity: int = 8192
     tree_capacity: int = 2048
 
