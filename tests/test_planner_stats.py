@@ -22,8 +22,9 @@ SEEDS = range(30)
 POINTS_PER_EDGE = 20
 SETTINGS = PlannerSettings()
 
-# 30 plans per level take tens of minutes on the 2-core CI machine and the planner does not yet
-# solve the flagship reliably (see issue 5): run with VMRRT_STATISTICAL=1.
+# The 120 plans take about 15 minutes on the 2-core CI machine, more than the suite's budget: run
+# with VMRRT_STATISTICAL=1. Last run (issue 5 note): 30/30 and 29/30 solved at 0 % and 20 % with
+# clean re-checks; at 30 % 26/30 with 3 re-check failures, so the 30 % test still fails.
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(os.environ.get("VMRRT_STATISTICAL") != "1",
                                  reason="statistical planner runs: set VMRRT_STATISTICAL=1")]
