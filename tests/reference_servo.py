@@ -22,8 +22,12 @@ def broyden_update(J, dq, dy, alpha, max_innovation):
     return J
 
 
-def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp):
-    """Runs the law on given target readings (T, ns): dict(q (T+1, nq), trusted (T, nt), wp (T,), stop, steps)."""
+def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
+    """Runs the law on given target readings (T, ns): dict(q (T+1, nq), trusted (T, nt), wp (T,), stop, steps).
+
+    With joint waypoints ``plan_q`` (K, nq) the step minimises |J dq + gain e|^2_W + beta |dq - gain (q_k - q)|^2,
+    beta = joint_weight^2.
+    """
     nt, nq = spec.ntarget, spec.nq
     lo = np.asarray(spec.q_low) + st.joint_margin
     hi = np.asarray(spec.q_high) - st.joint_margin
@@ -85,7 +89,12 @@ def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp):
             G = J.T @ W @ J
             mu = st.damping * np.trace(G) / nq + 1e-12
             e = np.where(rows, s - plan_s[wp], 0.0)
-            dq = -st.gain * np.linalg.solve(G + mu * np.eye(nq), J.T @ W @ e)
+            b = J.T @ W @ e
+            if plan_q is not None:
+                beta = st.joint_weight**2
+                mu += beta
+                b = b - beta * (np.asarray(plan_q[wp], np.float64) - q)
+            dq = -st.gain * np.linalg.solve(G + mu * np.eye(nq), b)
             big = np.max(np.abs(dq))
             if big > st.max_step:
                 dq *= st.max_step / big

@@ -76,6 +76,20 @@ def test_rollout_matches_float64_reference(free, settings, short_fn):
         assert not ref["trusted"].all()  # and rejects outliers
 
 
+def test_joint_term_matches_float64_reference(free, settings, short_fn):
+    """With the plan's joint waypoints the step adds the pull β (q_k − q); same law in float64, and it matters."""
+    q, s, J = _stand_in_plan(free, 3)
+    pq = (q + np.array([0.0, 0.04, -0.04, 0.0], np.float32)).astype(np.float32)  # joints slightly off the image's
+    key = jax.random.PRNGKey(5)
+    args = (key[None], jnp.asarray(q[:1]), jnp.asarray(s[None]), jnp.asarray(J[None]), jnp.array([3]))
+    r = short_fn(*args, jnp.asarray(pq[None]))
+    ref = reference_servo.rollout(np.asarray(r.trace.s[0]), free.spec, settings, q[0], s, J, 3, plan_q=pq)
+    np.testing.assert_allclose(np.asarray(r.trace.q[0]), ref["q"], atol=_Q_TOL)
+    assert int(r.stop[0]) == ref["stop"] and int(r.steps[0]) == ref["steps"]
+    image_only = short_fn(*args)
+    assert np.abs(np.asarray(image_only.trace.q[0]) - np.asarray(r.trace.q[0])).max() > 3 * _Q_TOL
+
+
 @pytest.fixture(scope="module")
 def test_fn(free, settings):
     """One cheap test camera (true projection, no rays): clean for J1 >= start - 0.02, outlier bursts

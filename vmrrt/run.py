@@ -278,7 +278,11 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
             raise ValueError(f"plan joint waypoints have shape {q_plan.shape}; the scene has nq = {spec.nq}")
         K = len(q_plan)
         s, J, K = pad_plan(np.asarray(the_plan.s)[:, : spec.ns], np.asarray(the_plan.J), plan_bucket(K))
-        r = _rollout_fn(world, settings, int(horizon), True)(keys, q0, jnp.asarray(s), jnp.asarray(J), jnp.int32(K))
+        if not np.all(np.isfinite(q_plan)):
+            raise ValueError("plan joint waypoints must be finite (NaN in a waypoint's q)")
+        pq = q_plan.astype(np.float32)[np.minimum(np.arange(len(s)), K - 1)]  # padded like s and J
+        r = _rollout_fn(world, settings, int(horizon), True)(keys, q0, jnp.asarray(s), jnp.asarray(J), jnp.int32(K),
+                                                             jnp.asarray(pq))
         waypoints_s = np.broadcast_to(s, (R,) + s.shape)
 
     return _graded(world, r, plan_fields, bool(direct), the_plan, waypoints_s, settings, int(horizon))

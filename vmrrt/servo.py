@@ -15,9 +15,19 @@ grading field. One control step at ``q_t``:
    ``waypoint_tol_px`` (Ĵ restarts from the plan's estimate at the waypoint reached); stop at
    the last one after ``settle_steps`` fully trusted steps within ``goal_tol_px``;
 4. with >= ``min_points`` trusted target points, step by the damped pseudo-inverse
-   ``Δq = −λ (ĴᵀWĴ + μI)⁻¹ ĴᵀW e`` (W: trusted rows), scaled to ``‖Δq‖∞ <= max_step`` and
-   clipped into the data-sheet joint limits; with fewer, hold still, and after ``lost_steps``
-   such steps in a row stop as ``LOST``. ``q`` is never NaN.
+   ``Δq = −λ (ĴᵀWĴ + μI + β I)⁻¹ (ĴᵀW e − β (q_k − q))`` (W: trusted rows), scaled to
+   ``‖Δq‖∞ <= max_step`` and clipped into the data-sheet joint limits; with fewer, hold still,
+   and after ``lost_steps`` such steps in a row stop as ``LOST``. ``q`` is never NaN.
+
+The joint term ``β = joint_weight²`` (px²/rad²) exists for plans, whose waypoints carry the joint
+readings ``q_k`` at which they were measured (data, not a model). The target's image pins down
+``q`` well only in its strong directions: a 4-point planar target seen from ~0.3 m has one weak
+(parallax) direction, along which the image changes by a few px per 0.1 rad, so a servo that
+reaches each image waypoint within ``waypoint_tol_px`` may drift by 0.1–0.2 rad from the planned
+corridor and let the obstacle hide a point. With ``β`` far below the squared strong singular
+values of ``Ĵ`` the term decides only the weak direction: it is the least-squares step of the
+image error plus a soft pull towards the planned joints. Without joint waypoints (the direct
+baseline: NaN ``q_k``) ``β = 0``: the plain law.
 
 A rollout is written for one robot (``rollout``) and batched with ``jax.vmap``; plans of
 different lengths are padded to a common ``Kmax`` (``pad_plan``). The jitted entry point is
@@ -83,6 +93,7 @@ class ServoSettings:
       alpha:           Broyden step α
       max_innovation:  Broyden's per-point innovation guard, px
       joint_margin:    distance kept from the joint limits, rad
+      joint_weight:    √β, px/rad: weight of the pull towards the plan's joint waypoints (0: image only)
     """
 
     gain: float = 0.3
@@ -100,6 +111,7 @@ class ServoSettings:
     alpha: float = 0.2
     max_innovation: float = 25.0
     joint_margin: float = 1e-3
+    joint_weight: float = 50.0
 
     def __post_init__(self):
         if not 0.0 < self.gain <= 1.0:
@@ -107,6 +119,8 @@ class ServoSettings:
         for name in ("max_step", "waypoint_tol_px", "goal_tol_px", "gate_px", "secant_step"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"servo setting {name} must be > 0, got {getattr(self, name)}")
+        if not self.joint_weight >= 0:
+            raise ValueError(f"servo setting joint_weight must be >= 0, got {self.joint_weight}")
         if self.lost_steps < 1 or self.min_points < 1 or self.settle_steps < 1:
             raise ValueError(f"lost_steps and min_points must be >= 1, got {self.lost_steps}, {self.min_points}")
 
@@ -198,8 +212,9 @@ class Rollout:
 # --------------------------------------------------------------------------------- kernels
 
 
-def control(J: jax.Array, e: jax.Array, w: jax.Array, gain: float, damping: float) -> jax.Array:
-    """Damped pseudo-inverse step ``−λ (JᵀWJ + μI)⁻¹ JᵀW e`` over the trusted rows.
+def control(J: jax.Array, e: jax.Array, w: jax.Array, gain: float, damping: float,
+            dq_plan: jax.Array | None = None, beta: float = 0.0) -> jax.Array:
+    """Damped pseudo-inverse step ``−λ (JᵀWJ + μI + βI)⁻¹ (JᵀW e − β dq_plan)`` over the trusted rows.
 
     Args:
       J:       Jacobian estimate of the target rows, px/rad       (ns, nq)
@@ -207,6 +222,8 @@ def control(J: jax.Array, e: jax.Array, w: jax.Array, gain: float, damping: floa
       w:       row is trusted                                      (ns,)
       gain:    λ
       damping: μ relative to trace(JᵀWJ)/nq
+      dq_plan: q_k − q, towards the plan's joint waypoint; NaN or None: no joint term   (nq,)
+      beta:    weight of the joint term, px²/rad²
 
     Returns:
       joint step, rad                                              (nq,)
@@ -217,7 +234,13 @@ def control(J: jax.Array, e: jax.Array, w: jax.Array, gain: float, damping: floa
     e = jnp.where(w, e, 0.0)
     G = jnp.sum(Jw[:, :, None] * Jw[:, None, :], axis=0)  # JᵀWJ, as broadcast arithmetic (a dot per rollout does not fuse)
     mu = damping * jnp.trace(G) / nq + 1e-12
-    return -gain * spd_solve(G + mu * jnp.eye(nq, dtype=J.dtype), jnp.sum(Jw * e[:, None], axis=0), mu)
+    b = jnp.sum(Jw * e[:, None], axis=0)
+    if dq_plan is not None and beta > 0:
+        has = jnp.all(jnp.isfinite(dq_plan))
+        bt = jnp.where(has, beta, 0.0).astype(J.dtype)
+        b = b - bt * jnp.where(has, dq_plan, 0.0)
+        mu = mu + bt
+    return -gain * spd_solve(G + mu * jnp.eye(nq, dtype=J.dtype), b, mu)
 
 
 def spd_solve(A: jax.Array, b: jax.Array, floor) -> jax.Array:
@@ -250,8 +273,9 @@ def spd_solve(A: jax.Array, b: jax.Array, floor) -> jax.Array:
     return jnp.stack(x)
 
 
-def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: ServoState, y: jax.Array):
-    """One control step of one rollout, given the reading ``y`` (ny,) at ``state.q``.
+def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: ServoState, y: jax.Array, plan_q=None):
+    """One control step of one rollout, given the reading ``y`` (ny,) at ``state.q``; ``plan_q`` (Kmax, nq)
+    the joint waypoints (None or NaN rows: image only).
 
     Returns the next state and the step's record (s, trusted, wp, error, done).
     """
@@ -307,7 +331,8 @@ def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: Servo
 
     # 4. the motion
     e = jnp.where(rows, s - plan_s[wp].astype(q.dtype), 0.0)
-    dq = control(J_now, e, rows, st.gain, st.damping)
+    dq_plan = None if plan_q is None else plan_q[wp].astype(q.dtype) - q
+    dq = control(J_now, e, rows, st.gain, st.damping, dq_plan, st.joint_weight**2)
     dq = jnp.where(jnp.all(jnp.isfinite(dq)), dq, 0.0)
     dq = dq * jnp.minimum(1.0, st.max_step / jnp.maximum(jnp.max(jnp.abs(dq)), 1e-30))
     halt = done | goal | lost | ~enough
@@ -331,7 +356,7 @@ def init_state(settings: ServoSettings, q0, s0, J0) -> ServoState:
 
 
 def rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: int, record: bool,
-            key, q0, plan_s, plan_J, n_wp) -> Rollout:
+            key, q0, plan_s, plan_J, n_wp, plan_q=None) -> Rollout:
     """``horizon`` control steps of one robot in closed loop with ``observer`` (``lax.scan``).
 
     Args:
@@ -345,6 +370,7 @@ def rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: in
       plan_s:   image waypoints, ``plan_s[0]`` the start features, padded   (Kmax, ns)
       plan_J:   Jacobian estimate of the target rows at each waypoint       (Kmax, ns, nq)
       n_wp:     number of real waypoints (>= 1)                             ()
+      plan_q:   joint angles of each waypoint, padded; None: image only     (Kmax, nq)
 
     Returns:
       ``Rollout``; batch with ``jax.vmap`` (keys, starts and plans).
@@ -361,7 +387,7 @@ def rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: in
         state, first = carry
         y = observer(jax.random.fold_in(key, t), state.q[None])[0]
         q = state.q
-        new, (s, trusted, wp, e_max, done) = step(settings, spec, plan_s, plan_J, n_wp, state, y)
+        new, (s, trusted, wp, e_max, done) = step(settings, spec, plan_s, plan_J, n_wp, state, y, plan_q)
         first = jnp.where((first < 0) & ~done & (jnp.sum(trusted) < settings.min_points), t, first)
         out = (q, s, trusted, wp, e_max, done) if record else None
         return (new, first), out
@@ -376,19 +402,20 @@ def rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: in
 
 def make_rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: int, record: bool = True,
                  shared_plan: bool = False):
-    """The jitted, batched entry point ``(keys (B,), q0 (B, nq), plan_s, plan_J, n_wp) -> Rollout``.
+    """The jitted, batched entry point ``(keys (B,), q0 (B, nq), plan_s, plan_J, n_wp, plan_q=None) -> Rollout``.
 
     With ``shared_plan`` the plan arrays are unbatched (one plan for every rollout: (Kmax, ns),
-    (Kmax, ns, nq), ()); otherwise they carry the batch axis B. Compiles once per shape.
+    (Kmax, ns, nq), (), (Kmax, nq)); otherwise they carry the batch axis B. ``plan_q`` None: the
+    image-only law. Compiles once per shape.
     """
     if horizon < 1:
         raise ValueError(f"servo horizon must be >= 1 step, got {horizon}")
 
-    def run(keys, q0, plan_s, plan_J, n_wp):
+    def run(keys, q0, plan_s, plan_J, n_wp, plan_q=None):
         _TRACES["rollout"] += 1
-        one = lambda k, q, s, J, n: rollout(observer, spec, settings, horizon, record, k, q, s, J, n)
-        axes = (0, 0, None, None, None) if shared_plan else 0
-        return jax.vmap(one, in_axes=axes)(keys, q0, plan_s, plan_J, n_wp)
+        one = lambda k, q, s, J, n, pq: rollout(observer, spec, settings, horizon, record, k, q, s, J, n, pq)
+        axes = (0, 0, None, None, None, None) if shared_plan else 0
+        return jax.vmap(one, in_axes=axes)(keys, q0, plan_s, plan_J, n_wp, plan_q)
 
     return jax.jit(run)
 

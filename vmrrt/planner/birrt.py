@@ -37,6 +37,7 @@ import numpy as np
 from vmrrt.estimate import estimate_jacobians, estimate_one
 from vmrrt.explore import explore
 from vmrrt.memory import Memory, knn
+from vmrrt.planner.consistency import consistent_jacobians
 from vmrrt.planner.plan import Plan
 from vmrrt.planner.problem import consensus
 from vmrrt.planner.settings import PlannerSettings
@@ -617,11 +618,13 @@ def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q,
     J = np.zeros((0, spec.ny, spec.nq), np.float32)
     fov = occ = np.zeros(0, np.float32)
     raw = 0
+    swapped = np.zeros(0, bool)
     if r["path_nodes"] is not None:
         q = np.stack([trees[w].q[i] for w, i in r["path_nodes"]])
         y = np.stack([trees[w].y[i] for w, i in r["path_nodes"]])
         J = np.stack([trees[w].J[i] for w, i in r["path_nodes"]])
         raw = len(q)
+        J, swapped = consistent_jacobians(q, y, J, spec.ns)
         keep, chk = shortcut(spec, q, y, J, st)
         q, y, J = q[keep], y[keep], J[keep]
         smoothed = smooth(spec, q, y, J, st) if st.smooth else None
@@ -638,7 +641,7 @@ def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q,
         tree_sizes=np.array([t.n for t in trees], np.int64), raw_waypoints=raw,
         measurements=int(stats["measurements"]), exploratory_motions=int(stats["exploratory_motions"]),
         outliers_detected=int(np.sum(label == 2)), outliers_replaced=int(stats["outliers_replaced"]),
-        outliers_dropped=int(stats["outliers_dropped"]), plan_time_s=total - r["compile_s"],
+        outliers_dropped=int(stats["outliers_dropped"]), jacobians_replaced=int(swapped.sum()), plan_time_s=total - r["compile_s"],
         compile_time_s=r["compile_s"], device_time_s=r["device_s"], explore_time_s=r["explore_s"],
         trees={"start": trees[0].export(), "goal": trees[1].export()}, settings=dataclasses.asdict(st),
     )

@@ -38,6 +38,8 @@ class Plan:
       outliers_detected:     memory samples labelled outlier
       outliers_replaced:     matches replaced by an inlier neighbour
       outliers_dropped:      matches dropped (no inlier neighbour)
+      jacobians_replaced:    raw waypoints whose gross Jacobian estimate took a path neighbour's
+                             (``vmrrt.planner.consistency``)
       plan_time_s:           wall time of planning, compilation excluded
       compile_time_s:        compilation of the round kernel (0 when cached)
       device_time_s:         time in the round kernel's calls
@@ -65,6 +67,7 @@ class Plan:
     outliers_detected: int = 0
     outliers_replaced: int = 0
     outliers_dropped: int = 0
+    jacobians_replaced: int = 0
     plan_time_s: float = 0.0
     compile_time_s: float = 0.0
     device_time_s: float = 0.0

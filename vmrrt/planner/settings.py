@@ -44,7 +44,8 @@ class PlannerSettings:
                         metric ``|dq|^2 + (w |ds|)^2``, rad/px
 
     Robust Jacobians (``vmrrt.estimate``):
-      k:                neighbours per estimate (static)
+      k:                neighbours per estimate (static); 32: with 16 the robust fit of a node whose
+                        neighbourhood is one exploratory cross (2 samples per joint) fails on ~10 % of nodes
       estimator:        "tukey", "huber" or "ls" (static)
       fit_radius:       largest neighbour distance, rad
       replace_radius:   an outlier sample is replaced by its nearest inlier neighbour within
@@ -106,7 +107,7 @@ class PlannerSettings:
     match_radius: float = 0.06
     image_weight: float = 1.0e-3
 
-    k: int = 16
+    k: int = 32
     estimator: str = "tukey"
     fit_radius: float = 0.15
     replace_radius: float = 0.1
