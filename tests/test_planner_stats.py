@@ -22,9 +22,10 @@ SEEDS = range(30)
 POINTS_PER_EDGE = 20
 SETTINGS = PlannerSettings()
 
-# The 120 plans take about 15 minutes on the 2-core CI machine, more than the suite's budget: run
-# with VMRRT_STATISTICAL=1. Last run (issue 5 note): 30/30 and 29/30 solved at 0 % and 20 % with
-# clean re-checks; at 30 % 26/30 with 3 re-check failures, so the 30 % test still fails.
+# The 120 plans take about 15 minutes on the 2-core CI machine (30 under load), more than the suite's
+# budget: run with VMRRT_STATISTICAL=1. Last run (k = 32, path-consistent Jacobians): 28/30 and 29/30
+# solved at 0 % and 20 %, 28/30 at 30 % (least squares 13/30, 1 failing the re-check); every
+# robust path clean under the re-check.
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(os.environ.get("VMRRT_STATISTICAL") != "1",
                                  reason="statistical planner runs: set VMRRT_STATISTICAL=1")]

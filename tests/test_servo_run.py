@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import collections
 import os
 
 import jax.numpy as jnp
@@ -91,6 +92,7 @@ def test_planned_execution_succeeds_on_flagship():
     for seed in range(30):
         res = run(FLAGSHIP, seed=seed, rollouts=1, noise_px=NOISE, outlier_ratio=OUTLIERS)
         outcomes.append("UNSOLVED" if res.grades is None else Outcome(int(res.grades.outcome[0])).name)
+    print(f"planned execution, 20 % outliers: {outcomes.count('SUCCESS')}/30 succeed", collections.Counter(outcomes))
     assert outcomes.count("SUCCESS") >= 28, outcomes
 
 
