@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import dataclasses
 import collections
+import dataclasses
 import os
 
 import jax.numpy as jnp
