@@ -1,10 +1,14 @@
 """Planner benchmark: plan time (median, p95, after compilation), success with a Wilson interval,
 samples per second through the batched round call, device versus host time, cold start.
 
-  python benchmarks/bench_planner.py --seeds 200 --outliers 0 0.2 [--variants 0]
+  python benchmarks/bench_planner.py --seeds 200 --outliers 0 0.2 [--variants 0] [--workers W]
 
 Writes benchmarks/results/bench_planner[_TAG].json and prints a table. Each row of the JSON's
 "trials" is one plan with its seed and settings; timings name the device they came from.
+
+``--workers W`` spreads the seeds of each (scene, outlier level) over W processes, each pinned to
+its own share of the CPU cores (for success statistics over many seeds on a many-core host); the
+per-plan times are then those of one process on ``cores/W`` cores, beside W - 1 others.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import os
 import platform
 import tempfile
@@ -44,6 +49,7 @@ def main(argv=None):
     ap.add_argument("--variants", type=int, default=0, help="generated scene variants (scenegen seeds 0..N-1) besides the flagship")
     ap.add_argument("--max-rounds", type=int, default=None)
     ap.add_argument("--tag", default="")
+    ap.add_argument("--workers", type=int, default=1, help="processes sharing the seeds (each pinned to cores/W cores)")
     args = ap.parse_args(argv)
     st = PlannerSettings() if args.max_rounds is None else PlannerSettings(max_rounds=args.max_rounds)
     scenes = [os.path.join(ROOT, "scenes", "wam_occlusion.xml")]
@@ -53,20 +59,21 @@ def main(argv=None):
         tmp = tempfile.mkdtemp()
         scenes += [generate(v, tmp)[0].path for v in range(args.variants)]
     device = f"{jax.devices()[0].device_kind} ({jax.default_backend()}), {os.cpu_count()} CPU cores, {platform.processor() or platform.machine()}"
+    if args.workers > 1:
+        device += f"; {args.workers} worker processes, each pinned to {max(1, os.cpu_count() // args.workers)} cores"
     trials, table = [], []
     for path in scenes:
         scene = vmrrt.load_scene(path)
         for outliers in args.outliers:
-            t = time.perf_counter()
-            cold = vmrrt.plan(scene, seed=10_000, outlier_ratio=outliers, noise_px=args.noise, settings=st)
-            cold_s = time.perf_counter() - t
-            rows = []
-            for seed in range(args.seeds):
-                p = vmrrt.plan(scene, seed=seed, outlier_ratio=outliers, noise_px=args.noise, settings=st)
-                rows.append(dict(scene=scene.name, outliers=outliers, seed=seed, solved=p.solved, plan_time_s=p.plan_time_s,
-                                 device_time_s=p.device_time_s, explore_time_s=p.explore_time_s, rounds=p.rounds,
-                                 samples=p.samples, measurements=p.measurements, waypoints=p.waypoints,
-                                 failure_reason=p.failure_reason))
+            job = (path, outliers, args.noise, args.max_rounds)
+            if args.workers > 1:
+                shares = [(job, list(range(w, args.seeds, args.workers)), w, args.workers) for w in range(args.workers)]
+                with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+                    parts = pool.map(_worker, shares)
+                cold_s, cold_compile_s = float(np.median([c for c, _, _ in parts])), float(np.median([c for _, c, _ in parts]))
+                rows = sorted((r for _, _, rs in parts for r in rs), key=lambda r: r["seed"])
+            else:
+                cold_s, cold_compile_s, rows = _plans(job, range(args.seeds))
             trials += rows
             ok = [r for r in rows if r["solved"]]
             times = np.array([r["plan_time_s"] for r in ok]) if ok else np.array([np.nan])
@@ -77,13 +84,40 @@ def main(argv=None):
                               median_s=float(np.median(times)), p95_s=float(np.percentile(times, 95)),
                               samples_per_s=sum(r["samples"] for r in rows) / max(dev, 1e-9),
                               device_fraction=dev / max(tot, 1e-9), cold_start_s=cold_s,
-                              cold_compile_s=cold.compile_time_s))
+                              cold_compile_s=cold_compile_s))
             r = table[-1]
             print(f"{r['scene']:>16} {outliers:4.0%}  solved {r['solved']:3d}/{r['n']:<3d} [{lo:.2f},{hi:.2f}]  "
                   f"median {r['median_s']:.2f} s  p95 {r['p95_s']:.2f} s  {r['samples_per_s']:.0f} samples/s  "
-                  f"device {r['device_fraction']:.0%}  cold {cold_s:.1f} s (compile {cold.compile_time_s:.1f} s)", flush=True)
+                  f"device {r['device_fraction']:.0%}  cold {cold_s:.1f} s (compile {cold_compile_s:.1f} s)", flush=True)
             _write(args.tag, dict(device=device, jax=jax.__version__, load_average=os.getloadavg(), settings=st.__dict__,
                                   summary=table, trials=trials))  # after every level: a cut-off run keeps its rows
+
+
+def _plans(job, seeds) -> tuple[float, float, list[dict]]:
+    """A cold plan (seed 10000: compilation), then one plan per seed: (cold_s, cold compile_s, rows)."""
+    path, outliers, noise, max_rounds = job
+    st = PlannerSettings() if max_rounds is None else PlannerSettings(max_rounds=max_rounds)
+    scene = vmrrt.load_scene(path)
+    t = time.perf_counter()
+    cold = vmrrt.plan(scene, seed=10_000, outlier_ratio=outliers, noise_px=noise, settings=st)
+    cold_s = time.perf_counter() - t
+    rows = []
+    for seed in seeds:
+        p = vmrrt.plan(scene, seed=seed, outlier_ratio=outliers, noise_px=noise, settings=st)
+        rows.append(dict(scene=scene.name, outliers=outliers, seed=seed, solved=p.solved, plan_time_s=p.plan_time_s,
+                         device_time_s=p.device_time_s, explore_time_s=p.explore_time_s, rounds=p.rounds,
+                         samples=p.samples, measurements=p.measurements, waypoints=p.waypoints,
+                         failure_reason=p.failure_reason))
+    return cold_s, cold.compile_time_s, rows
+
+
+def _worker(share) -> tuple[float, float, list[dict]]:
+    """One pool process: pinned to its share of the cores, plans its seeds (``_plans``)."""
+    job, seeds, w, n = share
+    cores = sorted(os.sched_getaffinity(0))
+    per = max(1, len(cores) // n)
+    os.sched_setaffinity(0, cores[w * per:(w + 1) * per] or cores)
+    return _plans(job, seeds)
 
 
 def _write(tag: str, result: dict):
