@@ -37,6 +37,7 @@ import numpy as np
 from vmrrt.estimate import estimate_jacobians, estimate_one
 from vmrrt.explore import explore
 from vmrrt.memory import Memory, knn
+from vmrrt.planner.compile_clock import compile_seconds
 from vmrrt.planner.plan import Plan
 from vmrrt.planner.problem import consensus
 from vmrrt.planner.settings import PlannerSettings
@@ -275,16 +276,13 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
 _COMPILED: dict = {}
 
 
-def _compiled(spec: Spec, st: PlannerSettings, args) -> tuple[callable, float]:
-    """The AOT-compiled round kernel for (spec, static settings, shapes) and its compile time (0 when cached)."""
+def _compiled(spec: Spec, st: PlannerSettings, args) -> callable:
+    """The AOT-compiled round kernel for (spec, static settings, shapes)."""
     shapes = tuple((a.shape, a.dtype) for a in jax.tree.leaves(args))
     key = (spec, _statics(st), shapes)
-    if key in _COMPILED:
-        return _COMPILED[key], 0.0
-    t = time.perf_counter()
-    fn = jax.jit(_round_kernel(spec, *_statics(st))).lower(*args).compile()
-    _COMPILED[key] = fn
-    return fn, time.perf_counter() - t
+    if key not in _COMPILED:
+        _COMPILED[key] = jax.jit(_round_kernel(spec, *_statics(st))).lower(*args).compile()
+    return _COMPILED[key]
 
 
 class _Budget:
@@ -391,6 +389,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     stats = collections.Counter(measurements=measurements, exploratory_motions=exploratory_motions)
     reasons = collections.Counter()
     budget = _Budget(st)
+    c_start = compile_seconds()  # compilation (any kernel) is excluded from the time budget
     params = _params(st)
     roots = jnp.asarray(ends_q)
     B, E = st.batch, st.explore_per_round
@@ -421,8 +420,8 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
         tn = np.array([t.n for t in trees], np.int32)
         args = (dmem, free, tq, ty, tJ, tn, k_round, box_lo.astype(np.float32), box_hi.astype(np.float32), roots,
                 slot_q, slot_forced, slot_which, params)
-        fn, c = _compiled(spec, st, args)
-        compile_s += c
+        fn = _compiled(spec, st, args)
+        compile_s = compile_seconds() - c_start
         t = time.perf_counter()
         out = jax.device_get(fn(*args))
         device_s += time.perf_counter() - t
@@ -609,6 +608,7 @@ def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q,
     if not isinstance(st, PlannerSettings):
         raise ValueError(f"settings must be PlannerSettings, got {type(st).__name__}")
     t0 = time.perf_counter()
+    c0 = compile_seconds()
     r = solve(observer, spec, start_y, goal_s, memory, start_q=start_q, goal_q=goal_q, settings=st,
               key=jax.random.fold_in(jax.random.key(int(seed)), 1), measurements=measurements, exploratory_motions=exploratory_motions)
     trees = r["trees"]
@@ -631,6 +631,7 @@ def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q,
     label = r["label"]
     stats = r["stats"]
     total = time.perf_counter() - t0
+    compile_s = compile_seconds() - c0  # every kernel compiled while planning (round, checks, smoother)
     return Plan(
         q=q, s=y[:, : spec.ns], o=y[:, spec.ns:], J=J, solved=r["path_nodes"] is not None,
         failure_reason="" if r["path_nodes"] is not None else _failure(r), scene=scene, seed=int(seed),
@@ -638,8 +639,8 @@ def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q,
         tree_sizes=np.array([t.n for t in trees], np.int64), raw_waypoints=raw,
         measurements=int(stats["measurements"]), exploratory_motions=int(stats["exploratory_motions"]),
         outliers_detected=int(np.sum(label == 2)), outliers_replaced=int(stats["outliers_replaced"]),
-        outliers_dropped=int(stats["outliers_dropped"]), plan_time_s=total - r["compile_s"],
-        compile_time_s=r["compile_s"], device_time_s=r["device_s"], explore_time_s=r["explore_s"],
+        outliers_dropped=int(stats["outliers_dropped"]), plan_time_s=total - compile_s,
+        compile_time_s=compile_s, device_time_s=r["device_s"], explore_time_s=r["explore_s"],
         trees={"start": trees[0].export(), "goal": trees[1].export()}, settings=dataclasses.asdict(st),
     )
 

@@ -39,7 +39,7 @@ class Plan:
       outliers_replaced:     matches replaced by an inlier neighbour
       outliers_dropped:      matches dropped (no inlier neighbour)
       plan_time_s:           wall time of planning, compilation excluded
-      compile_time_s:        compilation of the round kernel (0 when cached)
+      compile_time_s:        compilation while planning, any kernel (round, checks, smoother; 0 when cached)
       device_time_s:         time in the round kernel's calls
       explore_time_s:        time in exploration (observer calls)
       trees:                 both trees: {"start"|"goal": {q, y, J, inlier, parent, row}}
