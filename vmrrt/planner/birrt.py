@@ -35,11 +35,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from vmrrt.estimate import estimate_jacobians, estimate_one
-from vmrrt.explore import explore
 from vmrrt.memory import Memory, knn
 from vmrrt.planner.compile_clock import compile_seconds
 from vmrrt.planner.plan import Plan
-from vmrrt.planner.problem import consensus
+from vmrrt.planner.problem import consensus, measure_motions
 from vmrrt.planner.settings import PlannerSettings
 from vmrrt.planner.shortcut import shortcut
 from vmrrt.planner.smooth import smooth
@@ -489,9 +488,9 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 centres = np.zeros((E, spec.nq), np.float32)
                 centres[: len(chosen)] = [q for _, q in chosen]
                 centres[len(chosen):] = centres[0]
-                ex = explore(k_explore, observer, jnp.asarray(centres), st.explore_delta, (lo, hi))
+                eq, ey = measure_motions(k_explore, observer, centres, st.explore_delta, (lo, hi))
                 n = len(chosen) * (2 * spec.nq + 1)
-                eq, ey = np.asarray(ex.q)[:n], np.asarray(ex.y)[:n]
+                eq, ey = eq[:n], ey[:n]
                 if ey.shape[1] != spec.ny:
                     raise ValueError(f"observer returned readings of width {ey.shape[1]}, the spec says ny={spec.ny}")
                 mq[count:count + n], my[count:count + n], mv[count:count + n] = eq, ey, np.all(np.isfinite(eq), 1)

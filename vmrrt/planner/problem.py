@@ -18,7 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vmrrt.explore import explore
 from vmrrt.memory import Memory
 from vmrrt.planner.settings import PlannerSettings
 from vmrrt.types import Spec
@@ -119,6 +118,32 @@ def consensus(y: np.ndarray, n: int, agree_px: float) -> tuple[np.ndarray, bool]
     return out.reshape(ny), ok
 
 
+def measure_motions(key: jax.Array, observer: Observer, centres, delta: float, limits) -> tuple[np.ndarray, np.ndarray]:
+    """The configurations and readings of ``vmrrt.explore.explore`` (bit for bit), without its Jacobian.
+
+    The planner keeps only the raw samples, so the motions ``q ± delta e_i`` are made in numpy
+    (float32: the same rounding as ``explore.motions``) and the camera is called once.
+
+    Args:
+      key:      PRNG key, passed to the observer
+      observer: ``(key, q (N, nq)) -> y (N, ny)``
+      centres:  exploration centres, rad                                 (B, nq)
+      delta:    motion along each joint, rad
+      limits:   (q_low (nq,), q_high (nq,)), rad
+
+    Returns:
+      configurations, centre then +e_0, -e_0, +e_1 ... per centre       (B * (2 nq + 1), nq)
+      and their readings as delivered                                   (B * (2 nq + 1), ny)
+    """
+    c = np.asarray(centres, np.float32)
+    nq = c.shape[1]
+    eye = np.eye(nq, dtype=np.float32)
+    steps = np.concatenate([np.zeros((1, nq), np.float32), np.stack([eye, -eye], 1).reshape(2 * nq, nq)])
+    lo, hi = (np.asarray(a, np.float32) for a in limits)
+    q = np.clip(c[:, None, :] + np.float32(delta) * steps[None], lo, hi).reshape(-1, nq)
+    return q, np.asarray(observer(key, q), np.float32)
+
+
 NEAR_STD = 0.04  # rad; std of the prefill centres placed around the roots
 
 
@@ -170,9 +195,9 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
     centres = np.concatenate([centres, np.repeat(centres[-1:], pad, 0)])
     eqs, eys = [], []
     for j, kj in enumerate(jax.random.split(k_explore, len(centres) // E)):  # calls of the planner's batch
-        ex = explore(kj, observer, jnp.asarray(centres[j * E:(j + 1) * E]), st.explore_delta, spec.limits)
-        eqs.append(np.asarray(ex.q, np.float32))
-        eys.append(np.asarray(ex.y, np.float32))
+        eq, ey = measure_motions(kj, observer, centres[j * E:(j + 1) * E], st.explore_delta, spec.limits)
+        eqs.append(eq)
+        eys.append(ey)
     keep = st.prefill_centres * (2 * spec.nq + 1)
     eq, ey = np.concatenate(eqs)[:keep], np.concatenate(eys)[:keep]
     n = len(ty) + len(ey)
@@ -183,4 +208,4 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
                    goal_s=med[1, : spec.ns], memory=memory, measurements=n, exploratory_motions=len(ey))
 
 
-__all__ = ["Problem", "teach", "consensus", "prefill_centres", "define"]
+__all__ = ["Problem", "teach", "consensus", "measure_motions", "prefill_centres", "define"]
