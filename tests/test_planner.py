@@ -285,3 +285,18 @@ def test_teaching_survives_three_corrupted_readings_of_five():
     taught, tq, _ = teach(jax.random.key(1), observer, np.zeros((2, 4)), n=5)
     np.testing.assert_allclose(taught, np.tile(truth, (2, 1)), atol=0.5)
     assert len(tq) == 10
+
+
+def test_compile_seconds_counts_compiles_once():
+    from vmrrt.planner.compile_clock import _merge, compile_seconds
+
+    c0 = compile_seconds()
+    f = jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)
+    f(jnp.arange(7.0)).block_until_ready()
+    c1 = compile_seconds()
+    assert c1 > c0  # a fresh trace and compilation
+    f(jnp.arange(7.0)).block_until_ready()
+    assert compile_seconds() == c1  # cached: nothing compiled
+    union = []  # nested and overlapping spans count once
+    assert [_merge(union, *s) for s in ((0, 10), (2, 3), (8, 12), (20, 21), (-1, 25))] == [10, 0, 2, 1, 13]
+    assert union == [[-1, 25]]

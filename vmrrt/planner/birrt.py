@@ -630,7 +630,8 @@ def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q,
     label = r["label"]
     stats = r["stats"]
     total = time.perf_counter() - t0
-    compile_s = compile_seconds() - c0  # every kernel compiled while planning (round, checks, smoother)
+    # every kernel compiled while planning (round, checks, smoother); JAX times spans by the wall clock
+    compile_s = min(compile_seconds() - c0, total)
     return Plan(
         q=q, s=y[:, : spec.ns], o=y[:, spec.ns:], J=J, solved=r["path_nodes"] is not None,
         failure_reason="" if r["path_nodes"] is not None else _failure(r), scene=scene, seed=int(seed),

@@ -20,28 +20,28 @@ from jax import monitoring
 
 _EVENTS = frozenset(("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
                      "/jax/core/compile/backend_compile_duration"))
-_union: list[list[float]] = []  # disjoint [start, end] spans, sorted by start
+_union: list[list[float]] = []  # disjoint [start, end] spans of this process, sorted by start
 _total = [0.0]  # their summed length, s
 
 
-def _add(start: float, end: float) -> None:
-    """Merges the span [start, end] into the union and updates the total."""
-    i = bisect.bisect_left(_union, [start, start])
-    if i > 0 and _union[i - 1][1] >= start:
+def _merge(union: list[list[float]], start: float, end: float) -> float:
+    """Merges the span [start, end] into ``union`` (disjoint spans sorted by start, changed in place);
+    returns the seconds it adds to the union's length."""
+    i = bisect.bisect_left(union, [start, start])
+    if i > 0 and union[i - 1][1] >= start:
         i -= 1
-    j = i
-    lo, hi = start, end
-    while j < len(_union) and _union[j][0] <= end:
-        lo, hi = min(lo, _union[j][0]), max(hi, _union[j][1])
-        _total[0] -= _union[j][1] - _union[j][0]
+    j, lo, hi, covered = i, start, end, 0.0
+    while j < len(union) and union[j][0] <= end:
+        lo, hi = min(lo, union[j][0]), max(hi, union[j][1])
+        covered += union[j][1] - union[j][0]
         j += 1
-    _union[i:j] = [[lo, hi]]
-    _total[0] += hi - lo
+    union[i:j] = [[lo, hi]]
+    return hi - lo - covered
 
 
 def _listener(event: str, start: float, end: float, **_) -> None:
     if event in _EVENTS and end > start:
-        _add(start, end)
+        _total[0] += _merge(_union, start, end)
 
 
 monitoring.register_event_time_span_listener(_listener)
