@@ -1,7 +1,8 @@
 """Throughput of the UVS closed loop (vmrrt.servo): servo steps per second, observer included.
 
 B parallel direct-UVS rollouts of T control steps on the flagship scene (0.5 px noise, 20 %
-outliers), one shared 2-waypoint plan from the baseline's exploratory motions; every step
+outliers), one shared 2-waypoint plan from the baseline's exploratory motions, with the joint
+waypoints (start and goal keyframes) so that the law is the one plans execute; every step
 measures through ``World.observer()`` (MJX kinematics, camlight, ray-cast visibility, noise and
 outliers), gates the readings, Broyden-updates Ĵ and steps q. The horizon is fixed (done-masked
 rollouts still measure), so a cell is B·T steps. Trajectories are kept (``Trace``), as ``run``
@@ -71,6 +72,7 @@ def run(sizes, T: int, repeats: int, seed: int, scene_path: str, breakdown: bool
     settings = servo.ServoSettings(noise_px=0.5)
     ps, pJ = jax.jit(lambda k: servo.direct_start(k, obs, scene.spec, scene.start_q, scene.goal_q))(jax.random.PRNGKey(seed))
     f = servo.make_rollout(obs, scene.spec, settings, T, record=True, shared_plan=True)
+    pq = jnp.asarray(np.stack([scene.start_q, scene.goal_q]), jnp.float32)  # joint waypoints: the law as plans run it
     q_start = jnp.asarray(scene.start_q, jnp.float32)[None]
     y0, J0 = world.features(q_start)[0], world.jacobian(q_start)[0]
     linear = lambda key, q: y0[None] + (q - q_start) @ J0.T  # stand-in camera: the controller's own cost
@@ -79,7 +81,7 @@ def run(sizes, T: int, repeats: int, seed: int, scene_path: str, breakdown: bool
     for B in sizes:
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + B))
         q0 = jnp.tile(jnp.asarray(scene.start_q, jnp.float32), (B, 1))
-        args = (keys, q0, ps, pJ, jnp.int32(2))
+        args = (keys, q0, ps, pJ, jnp.int32(2), pq)
         t, compile_s = _time_compiled(f, args, repeats)
         row = dict(B=B, T=T, seconds=t, compile_s=compile_s, steps_per_s=B * T / t, seed=seed)
         line = f"{B:>9d} {T:>5d} {t:>11.3f} {B * T / t:>14.3e} {compile_s:>10.1f}"
