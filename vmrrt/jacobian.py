@@ -161,6 +161,7 @@ def fit(
     n_rescale: int = 3,
     n_score: int = N_SCORE,
     min_scale: float = MIN_SCALE_PX,
+    shared_subsets: bool = False,
 ) -> Fit:
     """Fits ``y ≈ y0 + J dq`` to one neighbourhood by LS, or Huber / Tukey IRLS.
 
@@ -170,6 +171,13 @@ def fit(
     ``n_iter`` IRLS steps; the first ``n_rescale`` take a fresh MAD scale of the residual norms,
     the later ones keep it (an M-step with fixed scale is cheaper and converges). LS weighs every
     valid reading equally. Invalid readings (NaN, or ``valid`` False) never enter a fit.
+
+    Where every point with ``nq + 1`` valid readings has them at every real neighbour (no NaN
+    among the real neighbours' readings of a fitted point), the points' minimal subsets and
+    scored neighbours coincide; ``shared_subsets=True`` then draws them, and factors their
+    normal equations, once for all points. It gives the same fit, faster; it is the caller's
+    promise (``vmrrt.estimate`` checks it per chunk of queries): where it does not hold, the
+    points with NaN-bearing neighbours get subsets that may hold invalid readings.
 
     Args:
       key:       PRNG key for the minimal subsets (unused, may be None, for "ls")
@@ -182,6 +190,7 @@ def fit(
       n_rescale: IRLS iterations that re-estimate the scale
       n_score:   valid neighbours (the first ones) whose median residual scores a subset
       min_scale: floor of the residual scale, pixels (``MIN_SCALE_PX``: see there)
+      shared_subsets: one set of minimal subsets for all points (static; see above)
 
     Returns:
       ``Fit``; batch over neighbourhoods with ``jax.vmap``.
@@ -227,7 +236,8 @@ def fit(
 
     theta = _wls(X, yp, w_valid)
     if estimator != "ls":
-        theta = _lmeds_start(key, X, yp, pvalid, n_subsets, n_score, theta)
+        pattern = nbr[:, None] if shared_subsets else pvalid
+        theta = _lmeds_start(key, X, yp, pattern, n_subsets, n_score, theta)
         weight_fn = _huber if estimator == "huber" else _tukey
         mask = pvalid.T
 
@@ -295,9 +305,11 @@ def _tukey(u):
     return jnp.where(u < TUKEY_C, (1.0 - (u / TUKEY_C) ** 2) ** 2, 0.0)
 
 
-def _masked_median(x: jax.Array, mask: jax.Array) -> jax.Array:
+def _masked_median(x: jax.Array, mask: jax.Array, squared: bool = False) -> jax.Array:
     """Median of ``x`` over its last axis where ``mask``; +inf where the mask is empty.
 
+    With ``squared``, ``x`` holds squares and the result is the median of their square roots
+    (the ranks of squares are those of their roots, so only the two middle values are rooted).
     Sort-free, by counting comparisons: with ``rank_i = #{j : x_j < x_i}``, the p-th smallest
     value (0-based) is ``max{x_i : rank_i <= p}``, ties included. For the 16-64 values of a
     neighbourhood these ``K²`` compares are one fused elementwise pass, several times faster
@@ -312,21 +324,27 @@ def _masked_median(x: jax.Array, mask: jax.Array) -> jax.Array:
     hi = (n // 2)[..., None]
     a = jnp.max(jnp.where(rank <= lo, x, -jnp.inf), axis=-1)
     b = jnp.max(jnp.where(rank <= hi, x, -jnp.inf), axis=-1)
+    if squared:
+        a, b = jnp.sqrt(a), jnp.sqrt(b)
     return jnp.where(n > 0, 0.5 * (a + b), jnp.inf)
 
 
-def _residuals(X: jax.Array, ypt: jax.Array, theta: jax.Array) -> jax.Array:
-    """Pixel distances ``‖y − [1, dq] θ‖``: X (K, m) or per point (npts, K, m), ypt (npts, K, 2),
-    θ (..., npts, m, 2) -> (..., npts, K).
+def _residuals(X: jax.Array, ypt: jax.Array, theta: jax.Array, squared: bool = False) -> jax.Array:
+    """Pixel distances ``‖y − [1, dq] θ‖`` (their squares with ``squared``): X (K, m) or per point
+    (npts, K, m), ypt (npts, K, 2), θ (..., npts, m, 2) -> (..., npts, K).
 
     Written as sums over the m columns, u and v apart (not ``einsum``): one fused
     elementwise pass; XLA's CPU backend is 3-4x slower on the equivalent batched contraction
     followed by the transposes it needs.
     """
     m = X.shape[-1]
-    du = sum(X[..., i] * theta[..., i, 0, None] for i in range(m)) - ypt[..., 0]
-    dv = sum(X[..., i] * theta[..., i, 1, None] for i in range(m)) - ypt[..., 1]
-    return jnp.sqrt(du * du + dv * dv)
+    # θ component-major and materialised, (m, 2, ..., npts): each term reads a contiguous block
+    # (1.1x the whole estimate on this CPU against strided reads of θ's minor axes).
+    tc = jax.lax.optimization_barrier(jnp.moveaxis(theta, (-2, -1), (0, 1)))
+    du = sum(X[..., i] * tc[i, 0, ..., None] for i in range(m)) - ypt[..., 0]
+    dv = sum(X[..., i] * tc[i, 1, ..., None] for i in range(m)) - ypt[..., 1]
+    d2 = du * du + dv * dv
+    return d2 if squared else jnp.sqrt(d2)
 
 
 def _spd_solve(G: list, b: list, with_pivot: bool = False):
@@ -408,8 +426,12 @@ def subset_indices(key: jax.Array, pvalid: jax.Array, n_subsets: int, m: int) ->
     Returns:
       neighbour indices; arbitrary where a point has fewer than m valid        (S, npts, m)
     """
-    K, npts = pvalid.shape
-    perm, n = _valid_order(pvalid)
+    return _draw_subsets(key, *_valid_order(pvalid), n_subsets, m)
+
+
+def _draw_subsets(key: jax.Array, perm: jax.Array, n: jax.Array, n_subsets: int, m: int) -> jax.Array:
+    """``subset_indices`` from ``_valid_order``: perm (npts, K), n (npts,) -> (S, npts, m)."""
+    npts, K = perm.shape
     uni = jax.random.uniform(key, (n_subsets, m))
     chosen, srt = [], []  # draw order, and the same positions ascending
     for j in range(m):  # uniform without replacement: the r-th of the not yet chosen
@@ -425,10 +447,13 @@ def subset_indices(key: jax.Array, pvalid: jax.Array, n_subsets: int, m: int) ->
     return jnp.take_along_axis(jnp.broadcast_to(perm, (n_subsets, npts, K)), pos, axis=-1)
 
 
-def _lmeds_start(key, X, yp, pvalid, n_subsets, n_score, fallback):
+def _lmeds_start(key, X, yp, pattern, n_subsets, n_score, fallback):
     """Best of ``n_subsets`` exact fits to random minimal subsets, per point, by median residual
     (``fallback`` (npts, m, 2) where every subset of a point is degenerate).
 
+    ``pattern`` (K, npts) is where the readings are valid; or (K, 1), one column for all
+    points (``fit``'s ``shared_subsets``): then the subsets, their normal equations and
+    Cholesky factors, and the scored neighbours are computed once and broadcast over the points.
     The median is taken over the first ``n_score`` neighbours with a valid reading of the
     point (the nearest, when neighbours come nearest first), or all of them if fewer.
     """
@@ -436,22 +461,22 @@ def _lmeds_start(key, X, yp, pvalid, n_subsets, n_score, fallback):
     npts = yp.shape[1]
     ypt = jnp.swapaxes(yp, 0, 1)  # (npts, K, 2)
     pts = jnp.arange(npts)
-    idx = subset_indices(key, pvalid, n_subsets, m)  # (S, npts, m)
+    perm, n = _valid_order(pattern)  # (npts or 1, K), (npts or 1,)
+    idx = _draw_subsets(key, perm, n, n_subsets, m)  # (S, npts or 1, m)
     Xg = X[idx]  # (S, npts, member, column): whole rows, one gather
-    Yg = ypt[pts[None, :, None], idx]  # (S, npts, member, 2)
+    Yg = ypt[pts[None, :, None], idx]  # (S, npts, member, 2), whatever idx's point axis
     Xs = [[Xg[..., k, i] for i in range(m)] for k in range(m)]  # [member][column] (S, npts)
     Ys = [Yg[..., k, :] for k in range(m)]  # (S, npts, 2)
     G = [[sum(Xs[k][i] * Xs[k][j] for k in range(m)) if j <= i else None for j in range(m)] for i in range(m)]
     b = [sum(Xs[k][i][..., None] * Ys[k] for k in range(m)) for i in range(m)]
     theta, pivot = _spd_solve(_ridge(G), b, with_pivot=True)  # (S, npts, m, 2), (S, npts)
     if n_score >= K:
-        r = _residuals(X, ypt, theta)  # (S, npts, K)
-        score = _masked_median(r, jnp.broadcast_to(pvalid.T, r.shape))
+        r2 = _residuals(X, ypt, theta, squared=True)  # (S, npts, K)
+        score = _masked_median(r2, jnp.broadcast_to(pattern.T, r2.shape), squared=True)
     else:
-        perm, n = _valid_order(pvalid)
-        sel = perm[:, :n_score]  # (npts, n_score)
-        r = _residuals(X[sel], ypt[pts[:, None], sel], theta)  # (S, npts, n_score)
-        score = _masked_median(r, jnp.broadcast_to(jnp.arange(n_score) < n[:, None], r.shape))
+        sel = perm[:, :n_score]  # (npts or 1, n_score)
+        r2 = _residuals(X[sel], ypt[pts[:, None], sel], theta, squared=True)  # (S, npts, n_score)
+        score = _masked_median(r2, jnp.broadcast_to(jnp.arange(n_score) < n[:, None], r2.shape), squared=True)
     # a degenerate subset (repeated or collinear configurations) fits its own members exactly and any
     # neighbours at those configurations, so its median residual can be small: it never starts IRLS
     score = jnp.where(pivot < MIN_SUBSET_PIVOT, jnp.inf, score)
