@@ -61,16 +61,18 @@ class Estimate:
 
 
 def estimate_one(key, memory: Memory, q0, y0, nb_idx, nb_mask, threshold, max_cond, *, estimator, n_subsets, n_iter,
-                 n_score=N_SCORE, min_scale=MIN_SCALE_PX):
+                 n_score=N_SCORE, min_scale=MIN_SCALE_PX, shared_subsets=False):
     """Fit of one query's neighbourhood and the label of its reading ``y0`` (NaN: none).
 
     Unbatched kernel (``q0`` (nq,), ``y0`` (ny,), ``nb_idx``/``nb_mask`` (k,)); returns
     a dict of the ``Estimate`` fields other than the neighbour indices and counts.
+    ``shared_subsets``: see ``vmrrt.jacobian.fit`` (its precondition is the caller's).
     """
     rows = jnp.maximum(nb_idx, 0)
     f = fit(
         key, memory.q[rows] - q0, memory.y[rows], nb_mask,
         estimator=estimator, n_subsets=n_subsets, n_iter=n_iter, n_score=n_score, min_scale=min_scale,
+        shared_subsets=shared_subsets,
     )
     npts = memory.npts
     y_pred = jnp.where(jnp.repeat(f.point_ok, 2), f.y0, jnp.nan)
@@ -106,13 +108,22 @@ def _compiled(k: int, estimator: str, n_subsets: int, n_iter: int, query_chunk: 
         def block(args):
             qb, yb, eb, kb = args
             nb = knn(memory, qb, k, radius, eb, chunk=memory_chunk)
-            out = jax.vmap(
-                lambda *a: kernel(*a[:-1], min_scale=a[-1]), in_axes=(0, None, 0, 0, 0, 0, None, None, None)
-            )(kb, memory, qb, yb, nb.idx, nb.mask, threshold, max_cond, min_scale)
-            out.update(
-                neighbor_idx=nb.idx, neighbor_dist=nb.dist, point_count=nb.point_count,
-                n_neighbors=nb.mask.sum(1).astype(jnp.int32),
-            )
+            n_nb = nb.mask.sum(1).astype(jnp.int32)
+
+            def fits(shared):
+                return jax.vmap(
+                    lambda *a: kernel(*a[:-1], min_scale=a[-1], shared_subsets=shared),
+                    in_axes=(0, None, 0, 0, 0, 0, None, None, None),
+                )(kb, memory, qb, yb, nb.idx, nb.mask, threshold, max_cond, min_scale)
+
+            if estimator == "ls":
+                out = fits(False)
+            else:
+                # Every fitted point read at every neighbour (no NaN among them): one set of minimal
+                # subsets per query serves all its points (``fit``'s shared_subsets), the same fit.
+                shared = jnp.all((nb.point_count == n_nb[:, None]) | (nb.point_count <= memory.nq))
+                out = jax.lax.cond(shared, lambda: fits(True), lambda: fits(False))
+            out.update(neighbor_idx=nb.idx, neighbor_dist=nb.dist, point_count=nb.point_count, n_neighbors=n_nb)
             return out
 
         out = jax.lax.map(block, xs)
