@@ -24,6 +24,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import time
 
 import jax
@@ -106,6 +107,17 @@ def bench(B: int, capacity: int, k: int, estimator: str, repeats: int, query_chu
     )
 
 
+def _git_commit() -> str | None:
+    """Short hash of this checkout's HEAD, with ``+dirty`` for uncommitted changes; None outside git."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True, text=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="B=4096, memory 1e4, K=32 only")
@@ -117,6 +129,7 @@ def main(argv=None):
     p.add_argument("--n-iter", type=int, default=N_ITER, help="IRLS iterations")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--query-chunk", type=int, default=1024, help="queries per lax.map step (larger on a GPU)")
+    p.add_argument("--commit", default=None, help="commit of the code measured (default: git rev-parse of this checkout)")
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_jacobian.json"))
     a = p.parse_args(argv)
     if a.quick:
@@ -147,6 +160,7 @@ def main(argv=None):
     meta = dict(device=device, platform=platform.platform(), cpu_cores=cores, jax=jax.__version__,
                 load_average_start=load0, load_average_end=os.getloadavg(), cpu_peak_gflops=peak,
                 n_subsets=a.n_subsets, n_iter=a.n_iter, n_score=N_SCORE, repeats=a.repeats, timing="min over repeats (wall)",
+                commit=a.commit or _git_commit(),
                 time=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     tmp = a.out + ".tmp"
     with open(tmp, "w") as f:
