@@ -60,6 +60,27 @@ def test_matches_float64_reference(estimator, ratio):
         np.testing.assert_array_equal(f.point_ok, ref["point_ok"])
 
 
+@pytest.mark.parametrize("estimator", ["huber", "tukey"])
+def test_shared_subsets_equal_per_point_subsets(estimator):
+    """Every point read at every (real) neighbour: one set of subsets for all points is the same fit,
+    compared at the robust start itself (no IRLS step: the start is what the subsets decide)."""
+    per_point = jax.jit(functools.partial(fit, estimator=estimator, shared_subsets=False, n_iter=0))
+    shared = jax.jit(functools.partial(fit, estimator=estimator, shared_subsets=True, n_iter=0))
+    _, dq, y, _ = neighbourhood(0, 0.3)
+    other = per_point(jax.random.key(99), dq, y, np.ones(K, bool))
+    assert relerr(other.J, np.asarray(per_point(jax.random.key(0), dq, y, np.ones(K, bool)).J)) > 1e-3  # keys matter
+    for seed in range(3):
+        _, dq, y, _ = neighbourhood(seed, 0.3)
+        valid = np.ones(K, bool)
+        valid[-3:] = False  # padded neighbours
+        key = jax.random.key(seed)
+        a, b = per_point(key, dq, y, valid), shared(key, dq, y, valid)
+        assert relerr(b.J, np.asarray(a.J)) < 1e-4, (estimator, seed)
+        np.testing.assert_allclose(b.weights, a.weights, atol=1e-4)
+        np.testing.assert_allclose(b.scale, a.scale, rtol=1e-4)
+        np.testing.assert_array_equal(b.point_ok, a.point_ok)
+
+
 def test_subsets_are_distinct_and_valid():
     rng = np.random.default_rng(0)
     pvalid = rng.random((K, 6)) < 0.6
