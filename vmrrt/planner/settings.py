@@ -73,7 +73,7 @@ class PlannerSettings:
       tree_capacity:    nodes per tree (static)
 
     Termination (any of):
-      max_rounds:       rounds
+      max_rounds:       rounds (1000: about 5 % of flagship seeds need 410-440 rounds, none of 30 more than 450)
       max_samples:      random samples drawn (None: no limit)
       max_time_s:       wall-clock seconds after compilation (None: no limit; not reproducible)
       max_measurements: readings the planner may take through the observer, exploration and
@@ -131,7 +131,7 @@ class PlannerSettings:
     memory_capacity: int = 8192
     tree_capacity: int = 2048
 
-    max_rounds: int = 400
+    max_rounds: int = 1000
     max_samples: int | None = None
     max_time_s: float | None = None
     max_measurements: int = 20000
