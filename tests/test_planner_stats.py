@@ -23,9 +23,9 @@ POINTS_PER_EDGE = 20
 SETTINGS = PlannerSettings()
 
 # The 120 plans take about 15 minutes on the 2-core CI machine (30 under load), more than the suite's
-# budget: run with VMRRT_STATISTICAL=1. Last run (k = 32, path-consistent Jacobians): 28/30 and 29/30
-# solved at 0 % and 20 %, 28/30 at 30 % (least squares 13/30, 1 failing the re-check); every
-# robust path clean under the re-check.
+# budget: run with VMRRT_STATISTICAL=1. Last run (k = 32, path-consistent Jacobians, 1000 rounds):
+# 29/30 and 30/30 solved at 0 % and 20 %, 30/30 at 30 % (least squares 23/30, 2 failing the
+# re-check); every robust path clean under the re-check. 13 minutes with the planned execution.
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(os.environ.get("VMRRT_STATISTICAL") != "1",
                                  reason="statistical planner runs: set VMRRT_STATISTICAL=1")]
