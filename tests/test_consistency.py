@@ -24,7 +24,7 @@ def test_good_path_keeps_every_estimate():
     out, replaced = consistent_jacobians(q, y, J, ns=8)
     assert not replaced.any()
     np.testing.assert_allclose(out, J.astype(np.float32))
-    assert max(prediction_error(q, y, J, k, k + 1, 8) for k in range(len(q) - 1)) < GROSS_PX
+    assert max(prediction_error(q, y, J[k], k, k + 1, 8) for k in range(len(q) - 1)) < GROSS_PX
 
 
 def test_gross_estimate_takes_a_neighbours():

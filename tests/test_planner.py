@@ -22,7 +22,8 @@ from vmrrt.types import Spec
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")
 BLOCKED = os.path.join(ROOT, "scenes", "wam_blocked.xml")
-PLANNING_MODULES = ("settings", "tree", "birrt", "problem", "shortcut", "smooth", "plan", "__init__")
+PLANNING_MODULES = ("settings", "tree", "birrt", "problem", "shortcut", "smooth", "plan", "consistency", "compile_clock",
+                    "__init__")
 FORBIDDEN = ("mujoco", "vmrrt.world", "vmrrt.scene", "vmrrt.scenegen", "vmrrt._mjx")
 SHORT = PlannerSettings(max_rounds=12)  # a round budget: reproducible, cheap
 

@@ -13,6 +13,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Observer = Callable[[jax.Array, jax.Array], jax.Array]
 
@@ -40,6 +41,8 @@ class Exploration:
 def motions(q: jax.Array, delta: float, limits: tuple | None = None) -> jax.Array:
     """The centre and ``q ± δ eᵢ`` per centre, clipped into ``limits`` when given.
 
+    A numpy ``q`` gives a numpy result of its dtype (the planner's host loop), a JAX one a JAX array.
+
     Args:
       q:      centres, rad                                  (B, nq)
       delta:  motion along each joint, rad
@@ -48,13 +51,14 @@ def motions(q: jax.Array, delta: float, limits: tuple | None = None) -> jax.Arra
     Returns:
       configurations, centre then +e₀, −e₀, +e₁, −e₁ …       (B, 2 nq + 1, nq)
     """
+    xp = np if isinstance(q, np.ndarray) else jnp
     nq = q.shape[-1]
-    eye = jnp.eye(nq, dtype=q.dtype)
-    steps = jnp.concatenate([jnp.zeros((1, nq), q.dtype), jnp.stack([eye, -eye], 1).reshape(2 * nq, nq)])
-    out = q[:, None, :] + delta * steps[None]
+    eye = xp.eye(nq, dtype=q.dtype)
+    steps = xp.concatenate([xp.zeros((1, nq), q.dtype), xp.stack([eye, -eye], 1).reshape(2 * nq, nq)])
+    out = q[:, None, :] + q.dtype.type(delta) * steps[None]
     if limits is not None:
-        lo, hi = (jnp.asarray(a, q.dtype) for a in limits)
-        out = jnp.clip(out, lo, hi)
+        lo, hi = (xp.asarray(a, q.dtype) for a in limits)
+        out = xp.clip(out, lo, hi)
     return out
 
 

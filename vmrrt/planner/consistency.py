@@ -21,9 +21,10 @@ GROSS_PX = 15.0  # a good estimate mispredicts a neighbour <= 0.2 rad away by th
 GAIN = 2.0  # the replacement must predict the neighbouring readings at least this many times better
 
 
-def prediction_error(q: np.ndarray, y: np.ndarray, J: np.ndarray, k: int, j: int, ns: int) -> float:
-    """Largest per-point pixel error of ``J[k]`` predicting the target reading at ``j`` from ``k`` (NaN-free points)."""
-    d = (y[j, :ns] - y[k, :ns] - J[k, :ns] @ (q[j] - q[k])).reshape(-1, 2)
+def prediction_error(q: np.ndarray, y: np.ndarray, Jk: np.ndarray, k: int, j: int, ns: int) -> float:
+    """Largest per-point pixel error of ``Jk`` (ny, nq) predicting the target reading at waypoint ``j`` from
+    waypoint ``k`` (points delivered at both)."""
+    d = (y[j, :ns] - y[k, :ns] - Jk[:ns] @ (q[j] - q[k])).reshape(-1, 2)
     e = np.linalg.norm(d, axis=1)
     e = e[np.isfinite(e)]
     return float(e.max()) if e.size else np.inf
@@ -49,13 +50,7 @@ def consistent_jacobians(q: np.ndarray, y: np.ndarray, J: np.ndarray, ns: int) -
         if not near:
             continue
         candidates = [k] + near
-
-        def score(c):
-            Jc = J.copy()
-            Jc[k] = J[c]
-            return max(prediction_error(q, y, Jc, k, j, ns) for j in near)
-
-        errors = [score(c) for c in candidates]
+        errors = [max(prediction_error(q, y, J[c], k, j, ns) for j in near) for c in candidates]
         best = int(np.argmin(errors))
         if best != 0 and errors[0] > max(GROSS_PX, GAIN * errors[best]):
             out[k], replaced[k] = J[candidates[best]], True

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vmrrt.explore import motions
 from vmrrt.memory import Memory
 from vmrrt.planner.settings import PlannerSettings
 from vmrrt.types import Spec
@@ -121,8 +122,8 @@ def consensus(y: np.ndarray, n: int, agree_px: float) -> tuple[np.ndarray, bool]
 def measure_motions(key: jax.Array, observer: Observer, centres, delta: float, limits) -> tuple[np.ndarray, np.ndarray]:
     """The configurations and readings of ``vmrrt.explore.explore`` (bit for bit), without its Jacobian.
 
-    The planner keeps only the raw samples, so the motions ``q ± delta e_i`` are made in numpy
-    (float32: the same rounding as ``explore.motions``) and the camera is called once.
+    The planner keeps only the raw samples, so the motions (``vmrrt.explore.motions`` on a numpy
+    float32 array) are made on the host and the camera is called once.
 
     Args:
       key:      PRNG key, passed to the observer
@@ -136,11 +137,7 @@ def measure_motions(key: jax.Array, observer: Observer, centres, delta: float, l
       and their readings as delivered                                   (B * (2 nq + 1), ny)
     """
     c = np.asarray(centres, np.float32)
-    nq = c.shape[1]
-    eye = np.eye(nq, dtype=np.float32)
-    steps = np.concatenate([np.zeros((1, nq), np.float32), np.stack([eye, -eye], 1).reshape(2 * nq, nq)])
-    lo, hi = (np.asarray(a, np.float32) for a in limits)
-    q = np.clip(c[:, None, :] + np.float32(delta) * steps[None], lo, hi).reshape(-1, nq)
+    q = motions(c, delta, limits).reshape(-1, c.shape[1])
     return q, np.asarray(observer(key, q), np.float32)
 
 
