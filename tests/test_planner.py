@@ -149,8 +149,8 @@ def test_invalid_inputs_refused(flagship):
                   goal_q=problem.goal_q, settings=SHORT)
 
 
-def test_path_order_across_trees_and_save_load(pinhole, tmp_path):
-    problem, st = pinhole
+def _solved_path(problem, st):
+    """A solved raw path (the first of seeds 0-3) checked for order and checked edges; (result, seed)."""
     for seed in range(4):
         r = birrt.solve(problem.observer, problem.spec, problem.start_y, problem.goal_s, problem.memory,
                         start_q=problem.start_q, goal_q=problem.goal_q, settings=st, key=jax.random.key(seed))
@@ -172,6 +172,20 @@ def test_path_order_across_trees_and_save_load(pinhole, tmp_path):
     assert bool(np.all(np.asarray(e.valid)))
     np.testing.assert_allclose(q[0], problem.start_q)
     np.testing.assert_allclose(q[-1], problem.goal_q)
+    return r, seed
+
+
+def test_few_fit_and_connect_slots_defer_and_still_connect(pinhole):
+    """With 2 fit slots and 1 connect slot per round, matched extension ends wait for a later round and
+    grown extensions go without a connect attempt; the path is still in order over checked edges."""
+    problem, st = pinhole
+    r, _ = _solved_path(problem, st.replace(fit_slots=2, connect_slots=1, max_rounds=600))
+    assert r["stats"]["deferred"] > 0 and r["stats"]["unconnected"] > 0, dict(r["stats"])
+
+
+def test_path_order_across_trees_and_save_load(pinhole, tmp_path):
+    problem, st = pinhole
+    r, seed = _solved_path(problem, st)
     # save / load round trip of a solved plan
     p = _plan(problem, settings=st, seed=seed)
     assert p.solved, p.failure_reason

@@ -8,11 +8,14 @@ everything the host needs to grow both trees:
 2. the nearest node of the slot's tree in the metric ``|dq|^2 + (w |ds|)^2`` and the
    extension end ``q_near + step * unit(q_rand - q_near)``, matched to its nearest memory
    sample within ``match_radius``; that sample's own reading is labelled by the robust fit of
-   its neighbours, an outlier is replaced by its nearest inlier neighbour, or dropped;
+   its neighbours, an outlier is replaced by its nearest inlier neighbour, or dropped. Only
+   matched ends need a fit (most land where no data is yet): the first ``fit_slots`` are
+   fitted, further ones are deferred to the next round;
 3. the edge check from the nearest node to the new data point (readings predicted by both
    ends' Jacobians, validity with reasons at ``L`` points);
-4. the connect chain of the other tree: up to ``connect_steps`` steps from its nearest node
-   towards the new data point, each step a labelled data point and a checked edge.
+4. for the first ``connect_slots`` extensions that passed, the connect chain of the other
+   tree: up to ``connect_steps`` steps from its nearest node towards the new data point, each
+   step a labelled data point and a checked edge, and the direct edge between the two.
 
 The host adds the valid nodes (RRT-Connect: extend one tree, connect the other; slots
 alternate the roles, so both trees grow every round), and where an extension end has no data
@@ -48,7 +51,7 @@ from vmrrt.types import Reason, Spec
 from vmrrt import validity
 from vmrrt.validity import check_edge, check_points
 
-OK, REPLACED, DROPPED, NODATA = 0, 1, 2, 3  # status of a data point match
+OK, REPLACED, DROPPED, NODATA, DEFERRED = 0, 1, 2, 3, 4  # status of a data point match (DEFERRED: no fit slot left)
 _STATS: collections.Counter = collections.Counter()  # kernel traces (tests read it)
 
 
@@ -61,10 +64,11 @@ def _params(st: PlannerSettings) -> dict:
 
 
 def _statics(st: PlannerSettings) -> tuple:
-    return (st.batch, st.connect_steps, st.k, st.estimator, st.n_subsets, st.n_iter, st.L)
+    return (st.batch, st.connect_steps, min(st.fit_slots, st.batch), min(st.connect_slots, st.batch), st.k, st.estimator,
+            st.n_subsets, st.n_iter, st.L)
 
 
-def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
+def _round_kernel(spec: Spec, batch, C, FE, M, k, estimator, n_subsets, n_iter, L):
     """The per-round device function for one spec and static settings (see module docstring)."""
     ns = spec.ns
     est_kw = dict(estimator=estimator, n_subsets=n_subsets, n_iter=n_iter)
@@ -89,49 +93,58 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         d["pred_known"] = jnp.where(nodata, jnp.all(jnp.isfinite(y[:, :ns]), axis=1), d["pred_known"])
         return d
 
-    def datapoint(key, memory, q, p):
+    def datapoint(key, memory, q, p, fits):
         """Nearest memory sample within match_radius, labelled by the robust fit of its neighbours; (N, nq) queries.
+
+        Only matched queries need a fit: the first ``fits`` of them (in query order) are fitted and
+        labelled, any further matched ones are DEFERRED (the host retries them next round), so the
+        round fits ``fits`` neighbourhoods however many of the N queries find data.
 
         A reading is an outlier when some point lies farther from the fit than
         ``max(outlier_threshold * scale, outlier_min_px)``: the pixel floor keeps the label from
         flagging the model's own curvature in neighbourhoods of nearly noise-free data.
         """
+        N, npts = q.shape[0], spec.npts
         m1 = knn(memory, q, 1, p["match_radius"])
         r0, matched = m1.idx[:, 0], m1.mask[:, 0]
-        rows0 = jnp.maximum(r0, 0)
-        q0 = jnp.where(matched[:, None], memory.q[rows0], q)
-        y0 = jnp.where(matched[:, None], memory.y[rows0], jnp.nan)
-        nb = knn(memory, q0, k, p["fit_radius"], jnp.where(matched, r0, -1))  # the sample's neighbours, not itself
-        fitmask = nb.mask
-        keys = jax.random.split(key, q.shape[0])
+        sel = jnp.nonzero(matched, size=fits, fill_value=N)[0]  # (F,) the fitted queries; N: an idle fit slot
+        live = sel < N
+        r0f = jnp.where(live, r0[jnp.minimum(sel, N - 1)], -1)
+        q0, y0 = memory.q[jnp.maximum(r0f, 0)], memory.y[jnp.maximum(r0f, 0)]
+        nb = knn(memory, q0, k, p["fit_radius"], r0f)  # the sample's neighbours, not itself
+        fitmask = nb.mask & live[:, None]
+        keys = jax.random.split(key, fits)
         est = jax.vmap(
             lambda kk, qq, yy, ii, mm: estimate_one(kk, memory, qq, yy, ii, mm, p["outlier_threshold"], p["max_cond"],
                                                     **est_kw)
         )(keys, q0, y0, nb.idx, fitmask)
-        npts = spec.npts
-        tol = jnp.maximum(p["outlier_threshold"] * est["scale"], p["outlier_min_px"])  # (N, npts)
+        tol = jnp.maximum(p["outlier_threshold"] * est["scale"], p["outlier_min_px"])  # (F, npts)
         ok_pt = est["point_ok"]
         d_own = jnp.linalg.norm((y0 - est["y_pred"]).reshape(-1, npts, 2), axis=-1)
         readable = ok_pt & jnp.isfinite(d_own)
-        labelled = matched & jnp.any(readable, axis=1)
+        labelled = live & jnp.any(readable, axis=1)
         outlier = labelled & jnp.any(readable & (d_own > tol), axis=1)
         rows = jnp.maximum(nb.idx, 0)
         pred_k = est["y_pred"][:, None, :] + jnp.einsum("bij,bkj->bki", est["J"], memory.q[rows] - q0[:, None, :])
-        d_k = jnp.linalg.norm((memory.y[rows] - pred_k).reshape(q.shape[0], k, npts, 2), axis=-1)  # (N, k, npts)
+        d_k = jnp.linalg.norm((memory.y[rows] - pred_k).reshape(fits, k, npts, 2), axis=-1)  # (F, k, npts)
         read_k = ok_pt[:, None, :] & jnp.isfinite(d_k)
         inlier_k = fitmask & jnp.any(read_k, axis=2) & jnp.all(~read_k | (d_k <= tol[:, None, :]), axis=2)
         cand = inlier_k & (nb.dist <= p["replace_radius"])
         has_rep = jnp.any(cand, axis=1)
         rep = jnp.take_along_axis(nb.idx, jnp.argmax(cand, axis=1)[:, None], axis=1)[:, 0]
-        row = jnp.where(~matched, -1, jnp.where(outlier, jnp.where(has_rep, rep, -1), r0))
-        status = jnp.where(~matched, NODATA, jnp.where(outlier, jnp.where(has_rep, REPLACED, DROPPED), OK))
+        # back to the N queries (idle fit slots write nowhere)
+        put = lambda fill, v: jnp.full((N,) + v.shape[1:], fill, v.dtype).at[sel].set(v, mode="drop")  # noqa: E731
+        fitted = put(False, live)
+        row = put(-1, jnp.where(outlier, jnp.where(has_rep, rep, -1), r0f))
+        status = put(OK, jnp.where(outlier, jnp.where(has_rep, REPLACED, DROPPED), OK))
+        status = jnp.where(~matched, NODATA, jnp.where(fitted, status, DEFERRED))
         rr = jnp.maximum(row, 0)
         use = row >= 0
         node_q = jnp.where(use[:, None], memory.q[rr], q)
-        node_y = jnp.where(use[:, None], memory.y[rr], delivered_view(est["y_pred"]))  # no data: the fit's prediction
-        pred_known = jnp.all(ok_pt[:, : spec.ntarget], axis=1)
-        return dict(row=row, orig=jnp.where(matched, r0, -1), q=node_q, y=node_y, J=est["J"],
-                    status=status.astype(jnp.int32), pred_known=pred_known, labelled=labelled)
+        node_y = jnp.where(use[:, None], memory.y[rr], put(jnp.nan, delivered_view(est["y_pred"])))  # dropped: the fit
+        return dict(row=row, orig=jnp.where(matched, r0, -1), q=node_q, y=node_y, J=put(0.0, est["J"]),
+                    status=status.astype(jnp.int32), pred_known=put(False, jnp.all(ok_pt[:, : spec.ntarget], axis=1)),
+                    labelled=put(False, labelled))
 
     def nearest(tq, ty, tn, q, s, p):
         """Nearest filled node of one tree to each query in |dq|^2 + (w |ds|)^2 (NaN image terms skipped)."""
@@ -235,39 +248,50 @@ def _round_kernel(spec: Spec, batch, C, k, estimator, n_subsets, n_iter, L):
         d = jnp.where(image[:, None], jax.vmap(image_step)(ya, Ja, img), d)
         dist = jnp.linalg.norm(d, axis=1)
         q_new = qa + d * jnp.minimum(1.0, p["step"] / jnp.maximum(dist, 1e-9))[:, None]
-        # 3. the connect chain of the other tree towards the extension end (fits for both in one batch)
-        bnear = jnp.where(other == 0, nearest(tq[0], ty[0], tn[0], q_new, s_dir, p),
-                          nearest(tq[1], ty[1], tn[1], q_new, s_dir, p))
-        qb, yb, Jb = tq[other, bnear], ty[other, bnear], tJ[other, bnear]
-        D = q_new - qb
+        # 3. the extension's data point and its edge check
+        k_ext, k_chain = jax.random.split(k_new)
+        new = predicted(datapoint(k_ext, memory, q_new, p, FE), qa, ya, Ja)
+        ext = edges(qa, ya, Ja, new["q"], new["y"], new["J"], p)
+        grown = ext.valid & ((new["status"] == OK) | (new["status"] == REPLACED))
+        # 4. the connect chain of the other tree towards the first M grown extensions (RRT-Connect)
+        cs = jnp.nonzero(grown, size=M, fill_value=B)[0]  # (M,) slots that connect; B: an idle connect slot
+        clive, ci = cs < B, jnp.minimum(cs, B - 1)
+        oth, qn, nw = other[ci], q_new[ci], {n: v[ci] for n, v in new.items()}
+        bnear = jnp.where(oth == 0, nearest(tq[0], ty[0], tn[0], qn, s_dir[ci], p),
+                          nearest(tq[1], ty[1], tn[1], qn, s_dir[ci], p))
+        qb, yb, Jb = tq[oth, bnear], ty[oth, bnear], tJ[oth, bnear]
+        D = qn - qb
         Dn = jnp.linalg.norm(D, axis=1)
         i = jnp.arange(1, C + 1, dtype=qb.dtype)
-        reached = i[None] * p["step"] >= Dn[:, None]  # (B, C): this step ends at the extension end
+        reached = i[None] * p["step"] >= Dn[:, None]  # (M, C): this step ends at the extension end
         frac = jnp.minimum(1.0, i[None] * p["step"] / jnp.maximum(Dn, 1e-9)[:, None])
         qc = qb[:, None] + frac[..., None] * D[:, None]
-        dp = datapoint(k_new, memory, jnp.concatenate([q_new, qc.reshape(B * C, spec.nq)]), p)
-        new = predicted({n: v[:B] for n, v in dp.items()}, qa, ya, Ja)
-        ch = {n: v[B:].reshape((B, C) + v.shape[1:]) for n, v in dp.items()}
+        # step-major order: when fits run short, first steps go first
+        dp = datapoint(k_chain, memory, qc.transpose(1, 0, 2).reshape(C * M, spec.nq), p, M * C)
+        ch = {n: jnp.swapaxes(v.reshape((C, M) + v.shape[1:]), 0, 1) for n, v in dp.items()}
         for n in ch:  # a step that reaches the extension end is that very data point
-            ch[n] = jnp.where(reached.reshape((B, C) + (1,) * (ch[n].ndim - 2)), new[n][:, None], ch[n])
+            ch[n] = jnp.where(reached.reshape((M, C) + (1,) * (ch[n].ndim - 2)), nw[n][:, None], ch[n])
         prev_q = jnp.concatenate([qb[:, None], ch["q"][:, :-1]], axis=1)
         prev_y = jnp.concatenate([yb[:, None], ch["y"][:, :-1]], axis=1)
         prev_J = jnp.concatenate([Jb[:, None], ch["J"][:, :-1]], axis=1)
-        flat = lambda a: a.reshape((B * C,) + a.shape[2:])  # noqa: E731
-        unflat = lambda a: a.reshape((B, C) + a.shape[1:])  # noqa: E731
+        flat = lambda a: a.reshape((M * C,) + a.shape[2:])  # noqa: E731
+        unflat = lambda a: a.reshape((M, C) + a.shape[1:])  # noqa: E731
         ch = {n: unflat(v) for n, v in predicted({n: flat(v) for n, v in ch.items()}, flat(prev_q), flat(prev_y),
                                                   flat(prev_J)).items()}
-        cat = lambda a, b: jnp.concatenate([a, flat(b)])  # noqa: E731
-        cat3 = lambda a, b, c: jnp.concatenate([a, flat(b), c])  # noqa: E731
+        cat = lambda a, b: jnp.concatenate([flat(a), b])  # noqa: E731
         # ... and the direct edge from the new data point to the other tree's nearest node
-        ev = edges(cat3(qa, prev_q, new["q"]), cat3(ya, prev_y, new["y"]), cat3(Ja, prev_J, new["J"]),
-                   cat3(new["q"], ch["q"], qb), cat3(new["y"], ch["y"], yb), cat3(new["J"], ch["J"], Jb), p)
-        ext = jax.tree.map(lambda a: a[:B], ev)
-        ce = jax.tree.map(lambda a: a[B:B + B * C].reshape((B, C) + a.shape[1:]), ev)
-        direct = ev.valid[B + B * C:] & (jnp.linalg.norm(new["q"] - qb, axis=1) <= p["connect_radius"])
+        ev = edges(cat(prev_q, nw["q"]), cat(prev_y, nw["y"]), cat(prev_J, nw["J"]),
+                   cat(ch["q"], qb), cat(ch["y"], yb), cat(ch["J"], Jb), p)
+        ce = jax.tree.map(lambda a: unflat(a[: M * C]), ev)
+        direct = ev.valid[M * C:] & (Dn <= p["connect_radius"])
+        # back to the B slots (idle connect slots write nowhere; slots without a chain are not connected)
+        put = lambda fill, v: jnp.full((B,) + v.shape[1:], fill, v.dtype).at[cs].set(v, mode="drop")  # noqa: E731
+        chain = {n: put(0, v) for n, v in ch.items()}
         return dict(
             q_rand=q_rand, near=near, q_new=q_new, new=new, ext_valid=ext.valid, ext_reasons=ext.first_reasons,
-            bnear=bnear, direct=direct, chain=ch, chain_q=qc, reached=reached, chain_valid=ce.valid, chain_reasons=ce.first_reasons,
+            connects=put(False, clive), bnear=put(0, bnear), direct=put(False, direct & clive), chain=chain,
+            chain_q=put(0.0, qc), reached=put(False, reached), chain_valid=put(False, ce.valid),
+            chain_reasons=put(0, ce.first_reasons),
         )
 
     return run
@@ -438,6 +462,10 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 _request(requests, w, out["q_new"][i], new["pred_known"][i], out["ext_valid"][i])
                 reasons[_nodata_reason(new["pred_known"][i], out["ext_valid"][i], out["ext_reasons"][i])] += 1
                 continue
+            if status == DEFERRED:  # matched data but no fit slot left this round: retried next round
+                stats["deferred"] += 1
+                pending.append((w, np.asarray(out["q_new"][i], np.float32)))
+                continue
             if status == DROPPED:
                 reasons["OUTLIER"] += 1
                 continue
@@ -452,6 +480,9 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 failure = f"tree capacity {st.tree_capacity} reached"
                 break
             checked.add((int(X.row[near]), row))
+            if not out["connects"][i]:  # more grown extensions than connect slots this round
+                stats["unconnected"] += 1
+                continue
             prev = int(out["bnear"][i])
             if out["direct"][i]:  # the new data point sees the other tree directly
                 checked.add((row, int(Y.row[prev])))
@@ -463,7 +494,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 if cstat == NODATA:
                     _request(requests, o, out["chain_q"][i, c_], ch["pred_known"][i, c_], out["chain_valid"][i, c_])
                     break
-                if cstat == DROPPED or not out["chain_valid"][i, c_]:
+                if cstat in (DROPPED, DEFERRED) or not out["chain_valid"][i, c_]:
                     break
                 crow = int(ch["row"][i, c_])
                 try:
@@ -500,7 +531,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 stats["measurements"] += n
                 stats["exploratory_motions"] += n
                 dmem = device_memory()
-                pending = [(w, np.asarray(q, np.float32)) for w, q in chosen]
+                pending = [(w, np.asarray(q, np.float32)) for w, q in chosen] + pending  # explored first
             explore_s += time.perf_counter() - t
     total_s = time.perf_counter() - t_start
     path_nodes = None
@@ -535,7 +566,7 @@ def _count_label(label, stats, d, i, c):
     """Records the label of a matched memory row (1 inlier, 2 outlier) and counts replaced / dropped."""
     get = (lambda n: d[n][i]) if c is None else (lambda n: d[n][i, c])
     status = int(get("status"))
-    if status == NODATA:
+    if status in (NODATA, DEFERRED):
         return
     orig = int(get("orig"))
     if status in (REPLACED, DROPPED):

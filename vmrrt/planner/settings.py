@@ -17,6 +17,12 @@ class PlannerSettings:
 
     Sampling and growth:
       batch:            random samples per round, one device call for all (static)
+      fit_slots:        extension ends fitted per round at most (static; clamped to ``batch``): only ends
+                        that match a memory sample need a robust fit (most land where no data is yet);
+                        matched ends beyond this many are retried the next round
+      connect_slots:    grown extensions per round whose connect chain runs at most (static; clamped to
+                        ``batch``): the other tree connects only towards extensions that passed their
+                        check, the rest are added without a connect attempt
       step:             largest joint-space length of one extension, rad
       connect_steps:    extensions of the other tree towards each new node per round (static)
       connect_radius:   a new node within this distance of the other tree's nearest node tries the
@@ -91,7 +97,9 @@ class PlannerSettings:
       smooth_weight:    weight of the barrier against the squared length, rad^2
     """
 
-    batch: int = 16
+    batch: int = 64
+    fit_slots: int = 32
+    connect_slots: int = 16
     step: float = 0.12
     connect_steps: int = 2
     connect_radius: float = 0.2
@@ -122,7 +130,7 @@ class PlannerSettings:
     min_singular: float = 1.0
     L: int = 16
 
-    explore_per_round: int = 8
+    explore_per_round: int = 16
     explore_delta: float = 0.02
     prefill_centres: int = 96
     prefill_spread: float = 0.3
@@ -148,7 +156,7 @@ class PlannerSettings:
     def __post_init__(self):
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"unknown estimator {self.estimator!r}; expected one of {ESTIMATORS}")
-        for name in ("batch", "connect_steps", "n_subsets", "explore_per_round", "prefill_centres",
+        for name in ("batch", "fit_slots", "connect_slots", "connect_steps", "n_subsets", "explore_per_round", "prefill_centres",
                      "teach_readings", "memory_capacity", "tree_capacity", "max_rounds", "smooth_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"settings.{name} must be >= 1, got {getattr(self, name)}")
