@@ -315,3 +315,15 @@ def test_compile_seconds_counts_compiles_once():
     union = []  # nested and overlapping spans count once
     assert [_merge(union, *s) for s in ((0, 10), (2, 3), (8, 12), (20, 21), (-1, 25))] == [10, 0, 2, 1, 13]
     assert union == [[-1, 25]]
+
+
+def test_nearest_node_search_matches_argmin_over_filled_rows():
+    """The chunked nearest-node search equals numpy's argmin over the filled rows (ties: the first)."""
+    rng = np.random.default_rng(3)
+    for cap, n in ((600, 1), (600, 257), (600, 600), (2048, 300)):  # 600: a buffer that is no multiple of a chunk
+        tq = rng.integers(0, 5, (cap, 4)).astype(np.float32)  # small integers: many exact ties
+        q = rng.integers(0, 5, (33, 4)).astype(np.float32)
+        got = jax.jit(lambda tq, n: birrt._argmin_filled(lambda a: jnp.sum((q[:, None] - a[None]) ** 2, -1), n, tq))(
+            tq, jnp.int32(n))
+        want = np.argmin(np.sum((q[:, None] - tq[None, :n]) ** 2, -1), axis=1)
+        np.testing.assert_array_equal(np.asarray(got), want)

@@ -148,12 +148,12 @@ def _round_kernel(spec: Spec, batch, C, FE, M, k, estimator, n_subsets, n_iter, 
 
     def nearest(tq, ty, tn, q, s, p):
         """Nearest filled node of one tree to each query in |dq|^2 + (w |ds|)^2 (NaN image terms skipped)."""
-        dq2 = jnp.sum((q[:, None, :] - tq[None]) ** 2, axis=-1)
-        ds = s[:, None, :] - ty[None, :, :ns]
-        ds2 = jnp.sum(jnp.where(jnp.isfinite(ds), ds, 0.0) ** 2, axis=-1)
-        d2 = dq2 + (p["image_weight"] ** 2) * ds2
-        d2 = jnp.where(jnp.arange(tq.shape[0])[None] < tn, d2, jnp.inf)
-        return jnp.argmin(d2, axis=1).astype(jnp.int32)
+        def d2(tq, ty):
+            ds = s[:, None, :] - ty[None, :, :ns]
+            ds2 = jnp.sum(jnp.where(jnp.isfinite(ds), ds, 0.0) ** 2, axis=-1)
+            return jnp.sum((q[:, None, :] - tq[None]) ** 2, axis=-1) + (p["image_weight"] ** 2) * ds2
+
+        return _argmin_filled(d2, tn, tq, ty)
 
     def image_chart(y):
         """Image coordinates of readings (..., ny): target centroid (u, v) and target minus obstacle centroid
@@ -168,10 +168,11 @@ def _round_kernel(spec: Spec, batch, C, FE, M, k, estimator, n_subsets, n_iter, 
 
     def nearest_image(ty, tn, img):
         """Nearest filled node of one tree to each image-chart sample (B, 4)."""
-        d = image_chart(ty)[None] - img[:, None]  # (B, N, 4)
-        d2 = jnp.sum(jnp.where(jnp.isfinite(d), d, 1e4) ** 2, axis=-1)
-        d2 = jnp.where(jnp.arange(ty.shape[0])[None] < tn, d2, jnp.inf)
-        return jnp.argmin(d2, axis=1).astype(jnp.int32)
+        def d2(ty):
+            d = image_chart(ty)[None] - img[:, None]  # (B, chunk, 4)
+            return jnp.sum(jnp.where(jnp.isfinite(d), d, 1e4) ** 2, axis=-1)
+
+        return _argmin_filled(d2, tn, ty)
 
     def image_step(y, J, img):
         """Joint direction that moves the node's image chart towards ``img``: the damped least-squares
@@ -295,6 +296,37 @@ def _round_kernel(spec: Spec, batch, C, FE, M, k, estimator, n_subsets, n_iter, 
         )
 
     return run
+
+
+NODE_CHUNK = 256  # tree nodes per step of the nearest-node search
+
+
+def _argmin_filled(d2, n, *nodes):
+    """Index of the nearest of the first ``n`` rows of ``nodes`` per query, visiting only filled chunks.
+
+    ``d2(*node_chunk) -> (B, chunk)`` gives the query-row distances of one chunk of rows; the
+    search runs ``ceil(n / NODE_CHUNK)`` steps (a tree of a few hundred nodes in a buffer of
+    thousands costs a few hundred), keeps the first of equal minima (as ``argmin``); (B,) int32.
+    """
+    cap = nodes[0].shape[0]
+    ch = min(NODE_CHUNK, cap)
+    pad = -cap % ch
+    nodes = [jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1)) for a in nodes] if pad else list(nodes)
+
+    def body(carry):
+        c, best, arg = carry
+        start = c * ch
+        d = d2(*(jax.lax.dynamic_slice_in_dim(a, start, ch) for a in nodes))
+        rows = start + jnp.arange(ch, dtype=jnp.int32)
+        d = jnp.where(rows[None] < n, d, jnp.inf)
+        j = jnp.argmin(d, axis=1)
+        dj = jnp.take_along_axis(d, j[:, None], axis=1)[:, 0]
+        better = dj < best
+        return c + 1, jnp.where(better, dj, best), jnp.where(better, start + j.astype(jnp.int32), arg)
+
+    B = d2(*(a[:1] for a in nodes)).shape[0]
+    init = (jnp.int32(0), jnp.full((B,), jnp.inf, jnp.float32), jnp.zeros((B,), jnp.int32))
+    return jax.lax.while_loop(lambda c: c[0] * ch < n, body, init)[2]
 
 
 _COMPILED: dict = {}

@@ -147,8 +147,8 @@ class PlannerSettings:
     shortcut: bool = True
     shortcut_max: float = 0.2
     smooth: bool = True
-    smooth_steps: int = 100
-    smooth_lr: float = 0.004
+    smooth_steps: int = 40
+    smooth_lr: float = 0.005
     smooth_radius: float = 0.05
     smooth_buffer: float = 5.0
     smooth_weight: float = 0.01
