@@ -117,7 +117,7 @@ def test_jit_and_batch_sizes_compile_once(world, flagship):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-3)  # float32, other fusion order
     n = world._cam._features._cache_size()
     world.features(q + 0.01)
-    world.features(around(flagship, 7, seed=5))      # 5 and 7 rows share the bucket of 8
+    world.features(around(flagship, 6, seed=5))      # 5 and 6 rows share the bucket of 6
     assert World(flagship, noise_px=2.0, outlier_ratio=0.5)._cam is world._cam  # compiled once per scene
     assert world._cam._features._cache_size() == n
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 
 import jax
 import numpy as np
@@ -123,8 +124,13 @@ class Reason(enum.IntFlag):
     @classmethod
     def describe(cls, bits: int) -> str:
         """'FOV|OCCLUSION' for a bit set, 'FREE' for 0."""
-        names = [m.name for m in cls if int(bits) & m.value]
-        return "|".join(names) if names else "FREE"
+        return _describe(cls, int(bits))
+
+
+@functools.lru_cache(maxsize=256)
+def _describe(cls, bits: int) -> str:
+    names = [m.name for m in cls if bits & m.value]
+    return "|".join(names) if names else "FREE"
 
 
 __all__ = ["Spec", "Observation", "Reason"]

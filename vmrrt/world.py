@@ -307,10 +307,10 @@ class World:
 
     def observer(self) -> Observer:
         """The planning side's camera: ``(key, q (B, nq)) -> y (B, ny)``, readings only."""
-        observe = self.observe
+        cam, noise_px, outlier_ratio = self._cam, self.noise_px, self.outlier_ratio
 
         def observer(key: jax.Array, q: jax.Array) -> jax.Array:
-            return observe(key, q).y
+            return _bucketed(lambda qq: cam._observe(key, qq, noise_px, outlier_ratio).y, cam._check(q))
 
         return observer
 
@@ -323,11 +323,16 @@ class World:
 
 
 def _bucketed(fn, q: jax.Array):
-    """fn(q) with q padded (last row repeated) to the next power of two, sliced back to B rows."""
+    """fn(q) with q padded (last row repeated) to the next bucket, sliced back to B rows.
+
+    Buckets are the powers of two and their 1.5 multiples (1, 2, 3, 4, 6, 8, 12, ...): at most two
+    compilations per octave of batch sizes, at most a third of the rows wasted (144 rows: 192)."""
     if isinstance(q, jax.core.Tracer) or q.shape[0] == 0:
         return fn(q)
     b = q.shape[0]
     bucket = 1 << (b - 1).bit_length()
+    if b > 2 and 3 * bucket // 4 >= b:
+        bucket = 3 * bucket // 4
     if bucket != b:
         q = jnp.concatenate([q, jnp.repeat(q[-1:], bucket - b, axis=0)])
     return jax.tree_util.tree_map(lambda a: a[:b], fn(q))

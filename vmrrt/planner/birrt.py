@@ -15,7 +15,8 @@ everything the host needs to grow both trees:
    ends' Jacobians, validity with reasons at ``L`` points);
 4. for the first ``connect_slots`` extensions that passed, the connect chain of the other
    tree: up to ``connect_steps`` steps from its nearest node towards the new data point, each
-   step a labelled data point and a checked edge, and the direct edge between the two.
+   step a labelled data point (``connect_fit_slots`` fits for all chains; a step left without
+   one ends its chain) and a checked edge, and the direct edge between the two.
 
 The host adds the valid nodes (RRT-Connect: extend one tree, connect the other; slots
 alternate the roles, so both trees grow every round), and where an extension end has no data
@@ -64,11 +65,12 @@ def _params(st: PlannerSettings) -> dict:
 
 
 def _statics(st: PlannerSettings) -> tuple:
-    return (st.batch, st.connect_steps, min(st.fit_slots, st.batch), min(st.connect_slots, st.batch), st.k, st.estimator,
-            st.n_subsets, st.n_iter, st.L)
+    M = min(st.connect_slots, st.batch)
+    return (st.batch, st.connect_steps, min(st.fit_slots, st.batch), M, min(st.connect_fit_slots, M * st.connect_steps),
+            st.k, st.estimator, st.n_subsets, st.n_iter, st.L)
 
 
-def _round_kernel(spec: Spec, batch, C, FE, M, k, estimator, n_subsets, n_iter, L):
+def _round_kernel(spec: Spec, batch, C, FE, M, FC, k, estimator, n_subsets, n_iter, L):
     """The per-round device function for one spec and static settings (see module docstring)."""
     ns = spec.ns
     est_kw = dict(estimator=estimator, n_subsets=n_subsets, n_iter=n_iter)
@@ -267,8 +269,8 @@ def _round_kernel(spec: Spec, batch, C, FE, M, k, estimator, n_subsets, n_iter, 
         reached = i[None] * p["step"] >= Dn[:, None]  # (M, C): this step ends at the extension end
         frac = jnp.minimum(1.0, i[None] * p["step"] / jnp.maximum(Dn, 1e-9)[:, None])
         qc = qb[:, None] + frac[..., None] * D[:, None]
-        # step-major order: when fits run short, first steps go first
-        dp = datapoint(k_chain, memory, qc.transpose(1, 0, 2).reshape(C * M, spec.nq), p, M * C)
+        # step-major order: when fit slots run short (most steps find no data), first steps go first
+        dp = datapoint(k_chain, memory, qc.transpose(1, 0, 2).reshape(C * M, spec.nq), p, FC)
         ch = {n: jnp.swapaxes(v.reshape((C, M) + v.shape[1:]), 0, 1) for n, v in dp.items()}
         for n in ch:  # a step that reaches the extension end is that very data point
             ch[n] = jnp.where(reached.reshape((M, C) + (1,) * (ch[n].ndim - 2)), nw[n][:, None], ch[n])

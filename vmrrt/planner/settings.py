@@ -100,6 +100,7 @@ class PlannerSettings:
     batch: int = 64
     fit_slots: int = 32
     connect_slots: int = 16
+    connect_fit_slots: int = 8
     step: float = 0.12
     connect_steps: int = 2
     connect_radius: float = 0.2
@@ -156,7 +157,7 @@ class PlannerSettings:
     def __post_init__(self):
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"unknown estimator {self.estimator!r}; expected one of {ESTIMATORS}")
-        for name in ("batch", "fit_slots", "connect_slots", "connect_steps", "n_subsets", "explore_per_round", "prefill_centres",
+        for name in ("batch", "fit_slots", "connect_slots", "connect_fit_slots", "connect_steps", "n_subsets", "explore_per_round", "prefill_centres",
                      "teach_readings", "memory_capacity", "tree_capacity", "max_rounds", "smooth_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"settings.{name} must be >= 1, got {getattr(self, name)}")
