@@ -72,8 +72,10 @@ def main(argv=None):
                     parts = pool.map(_worker, shares)
                 cold_s, cold_compile_s = float(np.median([c for c, _, _ in parts])), float(np.median([c for _, c, _ in parts]))
                 rows = sorted((r for _, _, rs in parts for r in rs), key=lambda r: r["seed"])
-            else:
-                cold_s, cold_compile_s, rows = _plans(job, range(args.seeds))
+            else:  # every finished plan is written at once (a run cut off keeps its trials)
+                meta = dict(device=device, jax=jax.__version__, settings=st.__dict__, summary=table, partial=True)
+                cold_s, cold_compile_s, rows = _plans(job, range(args.seeds),
+                                                      lambda done: _write(args.tag, dict(meta, trials=trials + done)))
             trials += rows
             ok = [r for r in rows if r["solved"]]
             times = np.array([r["plan_time_s"] for r in ok]) if ok else np.array([np.nan])
@@ -93,8 +95,10 @@ def main(argv=None):
                                   summary=table, trials=trials))  # after every level: a cut-off run keeps its rows
 
 
-def _plans(job, seeds) -> tuple[float, float, list[dict]]:
-    """A cold plan (seed 10000: compilation), then one plan per seed: (cold_s, cold compile_s, rows)."""
+def _plans(job, seeds, on_row=None) -> tuple[float, float, list[dict]]:
+    """A cold plan (seed 10000: compilation), then one plan per seed: (cold_s, cold compile_s, rows).
+
+    ``on_row(rows)`` is called with the rows so far after every plan."""
     path, outliers, noise, max_rounds = job
     st = PlannerSettings() if max_rounds is None else PlannerSettings(max_rounds=max_rounds)
     scene = vmrrt.load_scene(path)
@@ -108,6 +112,8 @@ def _plans(job, seeds) -> tuple[float, float, list[dict]]:
                          device_time_s=p.device_time_s, explore_time_s=p.explore_time_s, rounds=p.rounds,
                          samples=p.samples, measurements=p.measurements, waypoints=p.waypoints,
                          failure_reason=p.failure_reason))
+        if on_row is not None:
+            on_row(rows)
     return cold_s, cold.compile_time_s, rows
 
 
@@ -126,7 +132,8 @@ def _write(tag: str, result: dict):
     with open(out + ".tmp", "w") as fh:
         json.dump(result, fh, indent=1)
     os.replace(out + ".tmp", out)
-    print("wrote", out, flush=True)
+    if not result.get("partial"):
+        print("wrote", out, flush=True)
 
 
 if __name__ == "__main__":
