@@ -50,7 +50,7 @@ from vmrrt.planner.smooth import smooth
 from vmrrt.planner.tree import GOAL_ROW, START_ROW, Tree, TreeFull
 from vmrrt.types import Reason, Spec
 from vmrrt import validity
-from vmrrt.validity import check_edge, check_points
+from vmrrt.validity import check_edge, check_point, check_points
 
 OK, REPLACED, DROPPED, NODATA, DEFERRED = 0, 1, 2, 3, 4  # status of a data point match (DEFERRED: no fit slot left)
 _STATS: collections.Counter = collections.Counter()  # kernel traces (tests read it)
@@ -67,10 +67,10 @@ def _params(st: PlannerSettings) -> dict:
 def _statics(st: PlannerSettings) -> tuple:
     M = min(st.connect_slots, st.batch)
     return (st.batch, st.connect_steps, min(st.fit_slots, st.batch), M, min(st.connect_fit_slots, M * st.connect_steps),
-            st.k, st.estimator, st.n_subsets, st.n_iter, st.L)
+            st.explore_per_round, st.k, st.estimator, st.n_subsets, st.n_iter, st.L)
 
 
-def _round_kernel(spec: Spec, batch, C, FE, M, FC, k, estimator, n_subsets, n_iter, L):
+def _round_kernel(spec: Spec, batch, C, FE, M, FC, E, k, estimator, n_subsets, n_iter, L):
     """The per-round device function for one spec and static settings (see module docstring)."""
     ns = spec.ns
     est_kw = dict(estimator=estimator, n_subsets=n_subsets, n_iter=n_iter)
@@ -196,9 +196,16 @@ def _round_kernel(spec: Spec, batch, C, FE, M, FC, k, estimator, n_subsets, n_it
         f = lambda *a: check_edge(spec, *a, th, L, True)  # noqa: E731
         return jax.vmap(f)(qa, ya, Ja, qb, yb, Jb)
 
-    def run(memory, free_rows, tq, ty, tJ, tn, key, box_lo, box_hi, roots, slot_q, slot_forced, slot_which, p):
+    def run(memory, free_rows, mark_lo, tq, ty, tJ, tn, key, box_lo, box_hi, roots, slot_q, slot_forced, slot_which, p):
         _STATS["round_traces"] += 1
         B = batch
+        # 0. the point check of the rows measured since the last round (its exploration, at most E centres'
+        # motions from row mark_lo): free rows are where the sampling heads
+        th = validity.Thresholds(p["margin_px"], p["margin_rad"], p["min_singular"], jnp.int32(3))
+        rows_new = mark_lo + jnp.arange(E * (2 * spec.nq + 1), dtype=jnp.int32)
+        rn = jnp.minimum(rows_new, memory.capacity - 1)
+        pv = jax.vmap(lambda q, y: check_point(spec, q, y, None, th))(memory.q[rn], memory.y[rn])
+        free_rows = free_rows.at[jnp.where(rows_new < memory.count, rn, memory.capacity)].set(pv.valid, mode="drop")
         k_rand, k_bias, k_new, k_keep, k_img = jax.random.split(key, 5)
         other = 1 - slot_which
         k_u, k_pick, k_local = jax.random.split(k_rand, 3)
@@ -294,7 +301,7 @@ def _round_kernel(spec: Spec, batch, C, FE, M, FC, k, estimator, n_subsets, n_it
             q_rand=q_rand, near=near, q_new=q_new, new=new, ext_valid=ext.valid, ext_reasons=ext.first_reasons,
             connects=put(False, clive), bnear=put(0, bnear), direct=put(False, direct & clive), chain=chain,
             chain_q=put(0.0, qc), reached=put(False, reached), chain_valid=put(False, ce.valid),
-            chain_reasons=put(0, ce.first_reasons),
+            chain_reasons=put(0, ce.first_reasons), free=free_rows,
         )
 
     return run
@@ -416,6 +423,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     dmem = device_memory()
     free = np.zeros(cap, bool)  # memory rows whose own reading is a free point (sampling targets)
     _mark_free(spec, st, mq, my, free, 0, count)
+    marked = count  # rows past this are marked by the round kernel
     key, k_init = jax.random.split(key)
     # roots: start (taught reading) and goal (taught target, obstacle predicted by the robust fit)
     ends_q = np.stack([start_q, goal_q])
@@ -476,13 +484,14 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
         ty = np.stack([t.y for t in trees])
         tJ = np.stack([t.J for t in trees])
         tn = np.array([t.n for t in trees], np.int32)
-        args = (dmem, free, tq, ty, tJ, tn, k_round, box_lo.astype(np.float32), box_hi.astype(np.float32), roots,
+        args = (dmem, free, np.int32(marked), tq, ty, tJ, tn, k_round, box_lo.astype(np.float32), box_hi.astype(np.float32), roots,
                 slot_q, slot_forced, slot_which, params)
         fn = _compiled(spec, st, args)
         compile_s = compile_seconds() - c_start
         t = time.perf_counter()
         out = jax.device_get(fn(*args))
         device_s += time.perf_counter() - t
+        free, marked = out["free"], count
         rounds += 1
         samples += int(B - slot_forced.sum())
         requests: list[tuple[int, np.ndarray, bool]] = []
@@ -560,8 +569,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 if ey.shape[1] != spec.ny:
                     raise ValueError(f"observer returned readings of width {ey.shape[1]}, the spec says ny={spec.ny}")
                 mq[count:count + n], my[count:count + n], mv[count:count + n] = eq, ey, np.all(np.isfinite(eq), 1)
-                _mark_free(spec, st, mq, my, free, count, count + n)
-                count += n
+                count += n  # the next round's kernel marks the new rows free or not
                 stats["measurements"] += n
                 stats["exploratory_motions"] += n
                 dmem = device_memory()
