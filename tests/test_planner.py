@@ -104,14 +104,15 @@ def test_same_seed_same_plan_and_grading_fields_do_not_matter(flagship):
 
 def test_compilations_flat_across_rounds_and_plans(flagship):
     _, _, problem = flagship
-    _plan(problem)  # warm
+    warm = _plan(problem, settings=SHORT.replace(max_rounds=40), seed=3)  # a solved plan traces every kernel
+    assert warm.solved, warm.failure_reason
     traces = birrt._STATS["round_traces"]
     n_compiled = len(birrt._COMPILED)
     from vmrrt import validity
 
     v_traces = dict(validity._TRACES)
     with jax.log_compiles(False):
-        _plan(problem, settings=SHORT.replace(max_rounds=20), seed=3)
+        _plan(problem, settings=SHORT.replace(max_rounds=40), seed=5)
         _plan(problem, settings=SHORT.replace(max_rounds=5, margin_px=12.0, step=0.1), seed=4)
     assert birrt._STATS["round_traces"] == traces
     assert len(birrt._COMPILED) == n_compiled

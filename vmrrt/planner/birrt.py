@@ -339,6 +339,9 @@ def _argmin_filled(d2, n, *nodes):
 
 
 _COMPILED: dict = {}
+# XLA CPU's YNNPACK fusions (its default) make the round kernel, hundreds of small fusions, about
+# 16 % slower on the 2-core dev CPU (16.2 -> 13.6 ms at batch 64); the kernel alone is compiled without them
+CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 def _compiled(spec: Spec, st: PlannerSettings, args) -> callable:
@@ -346,7 +349,8 @@ def _compiled(spec: Spec, st: PlannerSettings, args) -> callable:
     shapes = tuple((a.shape, a.dtype) for a in jax.tree.leaves(args))
     key = (spec, _statics(st), shapes)
     if key not in _COMPILED:
-        _COMPILED[key] = jax.jit(_round_kernel(spec, *_statics(st))).lower(*args).compile()
+        lowered = jax.jit(_round_kernel(spec, *_statics(st))).lower(*args)
+        _COMPILED[key] = lowered.compile(CPU_OPTIONS if jax.default_backend() == "cpu" else None)
     return _COMPILED[key]
 
 
