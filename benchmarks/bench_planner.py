@@ -2,8 +2,10 @@
 samples per second through the batched round call, device versus host time, cold start.
 
   python benchmarks/bench_planner.py --seeds 200 --outliers 0 0.2 [--variants 0] [--workers W]
+  python benchmarks/bench_planner.py --no-flagship --variants 4 --variant-seeds 50 --tag variants
 
-Writes benchmarks/results/bench_planner[_TAG].json and prints a table. Each row of the JSON's
+Writes benchmarks/results/bench_planner[_TAG].json and prints a table (with several variants, one
+more row per level pools them). Each row of the JSON's
 "trials" is one plan with its seed and settings; timings name the device they came from.
 
 ``--workers W`` spreads the seeds of each (scene, outlier level) over W processes, each pinned to
@@ -47,12 +49,14 @@ def main(argv=None):
     ap.add_argument("--outliers", type=float, nargs="+", default=[0.0, 0.2])
     ap.add_argument("--noise", type=float, default=0.5)
     ap.add_argument("--variants", type=int, default=0, help="generated scene variants (scenegen seeds 0..N-1) besides the flagship")
+    ap.add_argument("--variant-seeds", type=int, default=None, help="seeds per variant and level (default: --seeds)")
+    ap.add_argument("--no-flagship", action="store_true", help="only the generated variants")
     ap.add_argument("--max-rounds", type=int, default=None)
     ap.add_argument("--tag", default="")
     ap.add_argument("--workers", type=int, default=1, help="processes sharing the seeds (each pinned to cores/W cores)")
     args = ap.parse_args(argv)
     st = PlannerSettings() if args.max_rounds is None else PlannerSettings(max_rounds=args.max_rounds)
-    scenes = [os.path.join(ROOT, "scenes", "wam_occlusion.xml")]
+    scenes = [] if args.no_flagship else [os.path.join(ROOT, "scenes", "wam_occlusion.xml")]
     if args.variants:
         from vmrrt.scenegen import generate
 
@@ -64,35 +68,53 @@ def main(argv=None):
     trials, table = [], []
     for path in scenes:
         scene = vmrrt.load_scene(path)
+        n_seeds = args.seeds if scene.name == "wam_occlusion" or args.variant_seeds is None else args.variant_seeds
         for outliers in args.outliers:
             job = (path, outliers, args.noise, args.max_rounds)
             if args.workers > 1:
-                shares = [(job, list(range(w, args.seeds, args.workers)), w, args.workers) for w in range(args.workers)]
+                shares = [(job, list(range(w, n_seeds, args.workers)), w, args.workers) for w in range(args.workers)]
                 with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
                     parts = pool.map(_worker, shares)
                 cold_s, cold_compile_s = float(np.median([c for c, _, _ in parts])), float(np.median([c for _, c, _ in parts]))
                 rows = sorted((r for _, _, rs in parts for r in rs), key=lambda r: r["seed"])
             else:  # every finished plan is written at once (a run cut off keeps its trials)
                 meta = dict(device=device, jax=jax.__version__, settings=st.__dict__, summary=table, partial=True)
-                cold_s, cold_compile_s, rows = _plans(job, range(args.seeds),
+                cold_s, cold_compile_s, rows = _plans(job, range(n_seeds),
                                                       lambda done: _write(args.tag, dict(meta, trials=trials + done)))
             trials += rows
-            ok = [r for r in rows if r["solved"]]
-            times = np.array([r["plan_time_s"] for r in ok]) if ok else np.array([np.nan])
-            dev = sum(r["device_time_s"] for r in rows)
-            tot = sum(r["plan_time_s"] for r in rows)
-            lo, hi = wilson(len(ok), len(rows))
-            table.append(dict(scene=scene.name, outliers=outliers, n=len(rows), solved=len(ok), wilson95=(lo, hi),
-                              median_s=float(np.median(times)), p95_s=float(np.percentile(times, 95)),
-                              samples_per_s=sum(r["samples"] for r in rows) / max(dev, 1e-9),
-                              device_fraction=dev / max(tot, 1e-9), cold_start_s=cold_s,
-                              cold_compile_s=cold_compile_s))
-            r = table[-1]
-            print(f"{r['scene']:>16} {outliers:4.0%}  solved {r['solved']:3d}/{r['n']:<3d} [{lo:.2f},{hi:.2f}]  "
-                  f"median {r['median_s']:.2f} s  p95 {r['p95_s']:.2f} s  {r['samples_per_s']:.0f} samples/s  "
-                  f"device {r['device_fraction']:.0%}  cold {cold_s:.1f} s (compile {cold_compile_s:.1f} s)", flush=True)
+            table.append(_row(scene.name, outliers, rows, cold_s, cold_compile_s))
+            _print(table[-1])
             _write(args.tag, dict(device=device, jax=jax.__version__, load_average=os.getloadavg(), settings=st.__dict__,
                                   summary=table, trials=trials))  # after every level: a cut-off run keeps its rows
+    if args.variants > 1:  # the variants pooled per level
+        for outliers in args.outliers:
+            rows = [r for r in trials if r["scene"].startswith("variant_") and r["outliers"] == outliers]
+            levels = [t for t in table if t["scene"].startswith("variant_") and t["outliers"] == outliers]
+            table.append(_row(f"{args.variants} variants", outliers, rows, float(np.median([t["cold_start_s"] for t in levels])),
+                              float(np.median([t["cold_compile_s"] for t in levels]))))
+            _print(table[-1])
+        _write(args.tag, dict(device=device, jax=jax.__version__, load_average=os.getloadavg(), settings=st.__dict__,
+                              summary=table, trials=trials))
+
+
+def _row(name: str, outliers: float, rows: list[dict], cold_s: float, cold_compile_s: float) -> dict:
+    """One summary row: success with its Wilson interval, plan time of the solved plans, samples/s, device share."""
+    ok = [r for r in rows if r["solved"]]
+    times = np.array([r["plan_time_s"] for r in ok]) if ok else np.array([np.nan])
+    dev = sum(r["device_time_s"] for r in rows)
+    tot = sum(r["plan_time_s"] for r in rows)
+    return dict(scene=name, outliers=outliers, n=len(rows), solved=len(ok), wilson95=wilson(len(ok), len(rows)),
+                median_s=float(np.median(times)), p95_s=float(np.percentile(times, 95)),
+                samples_per_s=sum(r["samples"] for r in rows) / max(dev, 1e-9), device_fraction=dev / max(tot, 1e-9),
+                cold_start_s=cold_s, cold_compile_s=cold_compile_s)
+
+
+def _print(r: dict):
+    lo, hi = r["wilson95"]
+    print(f"{r['scene']:>16} {r['outliers']:4.0%}  solved {r['solved']:3d}/{r['n']:<3d} [{lo:.2f},{hi:.2f}]  "
+          f"median {r['median_s']:.2f} s  p95 {r['p95_s']:.2f} s  {r['samples_per_s']:.0f} samples/s  "
+          f"device {r['device_fraction']:.0%}  cold {r['cold_start_s']:.1f} s (compile {r['cold_compile_s']:.1f} s)",
+          flush=True)
 
 
 def _plans(job, seeds, on_row=None) -> tuple[float, float, list[dict]]:
