@@ -6,7 +6,9 @@ outlier levels, least squares) live in test_planner_stats.py.
 """
 
 import ast
+import collections
 import os
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -143,7 +145,9 @@ def test_invalid_inputs_refused(flagship):
     # a goal image that the obstacle covers is refused before planning, with its reason
     occluded = problem.goal_s.copy()
     o = np.asarray(problem.memory.y[5:10, spec.ns:]).reshape(5, -1, 2)  # the goal's teaching readings
-    centre = np.nanmedian(np.nanmedian(o, axis=0), axis=0)
+    with warnings.catch_warnings():  # obstacle corners hidden in all five readings have no median
+        warnings.simplefilter("ignore", RuntimeWarning)
+        centre = np.nanmedian(np.nanmedian(o, axis=0), axis=0)
     occluded = (occluded.reshape(-1, 2) - occluded.reshape(-1, 2).mean(0) + centre).reshape(-1)
     with pytest.raises(ValueError, match="goal is invalid"):
         plan_with(problem.observer, spec, problem.start_y, occluded, problem.memory, start_q=problem.start_q,
@@ -328,3 +332,37 @@ def test_nearest_node_search_matches_argmin_over_filled_rows():
             tq, jnp.int32(n))
         want = np.argmin(np.sum((q[:, None] - tq[None, :n]) ** 2, -1), axis=1)
         np.testing.assert_array_equal(np.asarray(got), want)
+
+
+def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out():
+    """``_path_holds`` re-checks a connected path; a failing edge's child leaves its tree with its subtree."""
+    from vmrrt.planner.tree import CUT_Q, Tree
+
+    spec = PIN_SPEC
+    J = np.vstack([np.eye(4), np.eye(4)]).astype(np.float32) * 200.0  # full rank, px/rad
+    y0 = np.array([300, 220, 340, 220, 340, 260, 300, 260], np.float32)
+
+    def reading(q):
+        return y0 + J @ q
+
+    def trees_with(y_mid):
+        start, goal = Tree(8, 4, 8, 8), Tree(8, 4, 8, 8)
+        q0, qm, q1 = np.zeros(4, np.float32), np.full(4, 0.05, np.float32), np.full(4, 0.1, np.float32)
+        start.add(-1, q0, reading(q0), J, True, -1)
+        m = start.add(7, qm, y_mid(qm), J, True, 0)
+        start.add(8, qm + 0.01, y_mid(qm + 0.01), J, True, m)  # a child of m: cut with it
+        goal.add(-2, q1, reading(q1), J, True, -1)
+        return [start, goal], m
+
+    stats = collections.Counter()
+    trees, m = trees_with(reading)
+    assert birrt._path_holds(spec, SHORT, trees, (0, m, 0, False), stats)
+    outside = lambda q: reading(q) + np.float32(400.0)  # noqa: E731  every point right of the image
+    trees, m = trees_with(outside)
+    assert not birrt._path_holds(spec, SHORT, trees, (0, m, 0, False), stats)
+    assert stats["paths_rejected"] == 1 and stats["nodes_cut"] == 2
+    assert trees[0].alive[:3].tolist() == [True, False, False]
+    assert np.all(trees[0].search_view()[0][1:3] == CUT_Q) and np.all(np.isnan(trees[0].search_view()[1][1:3]))
+    assert trees[0].add(7, np.zeros(4), y0, J, True, 0) == -1, "a cut data point does not re-enter its tree"
+    with pytest.raises(ValueError, match="root"):
+        trees[0].cut(0)

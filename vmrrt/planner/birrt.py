@@ -45,7 +45,7 @@ from vmrrt.planner.consistency import consistent_jacobians
 from vmrrt.planner.plan import Plan
 from vmrrt.planner.problem import consensus, measure_motions
 from vmrrt.planner.settings import PlannerSettings
-from vmrrt.planner.shortcut import shortcut
+from vmrrt.planner.shortcut import edge_checks, shortcut
 from vmrrt.planner.smooth import smooth
 from vmrrt.planner.tree import GOAL_ROW, START_ROW, Tree, TreeFull
 from vmrrt.types import Reason, Spec
@@ -191,8 +191,11 @@ def _round_kernel(spec: Spec, batch, C, FE, M, FC, E, k, estimator, n_subsets, n
         lam = 1e-3 * jnp.trace(A @ A.T) + 1e-9
         return A.T @ jnp.linalg.solve(A @ A.T + lam * jnp.eye(4), e)
 
+    def thresholds(p):
+        return validity.Thresholds(p["margin_px"], p["margin_rad"], p["min_singular"], jnp.int32(3))
+
     def edges(qa, ya, Ja, qb, yb, Jb, p):
-        th = validity.Thresholds(p["margin_px"], p["margin_rad"], p["min_singular"], jnp.int32(3))
+        th = thresholds(p)
         f = lambda *a: check_edge(spec, *a, th, L, True)  # noqa: E731
         return jax.vmap(f)(qa, ya, Ja, qb, yb, Jb)
 
@@ -201,7 +204,7 @@ def _round_kernel(spec: Spec, batch, C, FE, M, FC, E, k, estimator, n_subsets, n
         B = batch
         # 0. the point check of the rows measured since the last round (its exploration, at most E centres'
         # motions from row mark_lo): free rows are where the sampling heads
-        th = validity.Thresholds(p["margin_px"], p["margin_rad"], p["min_singular"], jnp.int32(3))
+        th = thresholds(p)
         rows_new = mark_lo + jnp.arange(E * (2 * spec.nq + 1), dtype=jnp.int32)
         rn = jnp.minimum(rows_new, memory.capacity - 1)
         pv = jax.vmap(lambda q, y: check_point(spec, q, y, None, th))(memory.q[rn], memory.y[rn])
@@ -484,8 +487,8 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
             box_hi = np.minimum(mq[:count][good].max(0) + st.sample_margin, hi)
         else:
             box_lo, box_hi = lo, hi
-        tq = np.stack([t.q for t in trees])
-        ty = np.stack([t.y for t in trees])
+        views = [t.search_view() for t in trees]
+        tq, ty = np.stack([v[0] for v in views]), np.stack([v[1] for v in views])
         tJ = np.stack([t.J for t in trees])
         tn = np.array([t.n for t in trees], np.int32)
         args = (dmem, free, np.int32(marked), tq, ty, tJ, tn, k_round, box_lo.astype(np.float32), box_hi.astype(np.float32), roots,
@@ -526,6 +529,8 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
             except TreeFull:
                 failure = f"tree capacity {st.tree_capacity} reached"
                 break
+            if n_new < 0:  # the data point of a cut node
+                continue
             checked.add((int(X.row[near]), row))
             if not out["connects"][i]:  # more grown extensions than connect slots this round
                 stats["unconnected"] += 1
@@ -549,6 +554,8 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 except TreeFull:
                     failure = f"tree capacity {st.tree_capacity} reached"
                     break
+                if nxt < 0:
+                    break
                 checked.add((int(Y.row[prev]), crow))
                 prev = nxt
                 if out["reached"][i, c_]:
@@ -558,6 +565,8 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 break
         if failure is not None:
             break
+        if solution is not None and not _path_holds(spec, st, trees, solution, stats):
+            solution = None  # an edge failed the re-check with path-consistent Jacobians: it was cut, grow on
         if solution is None and requests:
             t = time.perf_counter()
             chosen = _choose_requests(requests, E, st.match_radius)
@@ -582,10 +591,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     total_s = time.perf_counter() - t_start
     path_nodes = None
     if solution is not None:
-        w, n_x, n_y, shared = solution
-        px = [(w, j) for j in trees[w].path(n_x)]
-        py = [(1 - w, j) for j in trees[1 - w].path(n_y)][::-1][int(shared):]  # the shared data point once
-        path_nodes = px + py if w == 0 else (px + py)[::-1]
+        path_nodes = _path_nodes(trees, solution)
     elif failure is None:
         failure = "no solution"
     return dict(
@@ -593,6 +599,40 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
         rounds=rounds, samples=samples, compile_s=compile_s, device_s=device_s, explore_s=explore_s, total_s=total_s,
         memory=(mq[:count].copy(), my[:count].copy()), label=label[:count].copy(),
     )
+
+
+def _path_nodes(trees, solution) -> list[tuple[int, int]]:
+    """(tree, node) from the start root to the goal root across the connection."""
+    w, n_x, n_y, shared = solution
+    px = [(w, j) for j in trees[w].path(n_x)]
+    py = [(1 - w, j) for j in trees[1 - w].path(n_y)][::-1][int(shared):]  # the shared data point once
+    return px + py if w == 0 else (px + py)[::-1]
+
+
+def _path_holds(spec: Spec, st: PlannerSettings, trees, solution, stats) -> bool:
+    """Re-checks a connected path's edges with path-consistent Jacobians; cuts the first failing edge.
+
+    Each tree edge passed its check with the Jacobians its ends had; ``consistent_jacobians`` may
+    replace a gross estimate by a path neighbour's (as ``plan_with`` does before shortcutting), and
+    an edge that fails with the replaced one is cut from its tree (the child and its subtree), so
+    that the trees grow on without it. Returns True when every edge passes.
+    """
+    nodes = _path_nodes(trees, solution)
+    q, y, J = (np.stack([getattr(trees[w], f)[i] for w, i in nodes]) for f in ("q", "y", "J"))
+    J, _ = consistent_jacobians(q, y, J, spec.ns)
+    valid = edge_checks(spec, q, y, J, [(i, i + 1) for i in range(len(q) - 1)], st)["valid"]
+    if np.all(valid):
+        return True
+    k = int(np.argmin(valid))
+    (wa, a), (wb, b) = nodes[k], nodes[k + 1]
+    if wa == wb:  # an edge of one tree: cut its child
+        child = (wa, b) if trees[wa].parent[b] == a else (wa, a)
+    else:  # the connection: cut the node the round added (the shared data point's copy in the other tree)
+        w, n_x, n_y, shared = solution
+        child = (1 - w, n_y) if shared else (w, n_x)
+    stats["paths_rejected"] += 1
+    stats["nodes_cut"] += trees[child[0]].cut(child[1])
+    return False
 
 
 FREE_CHUNK = 256  # memory rows per check_points call (fixed: one compilation)

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 _ARRAYS = ("q", "s", "o", "J", "edge_fov_margin", "edge_occlusion_margin", "tree_sizes")
-_TREE_FIELDS = ("q", "y", "J", "inlier", "parent", "row")
+_TREE_FIELDS = ("q", "y", "J", "inlier", "parent", "row", "alive")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -44,7 +44,7 @@ class Plan:
       compile_time_s:        compilation while planning, any kernel (round, checks, smoother; 0 when cached)
       device_time_s:         time in the round kernel's calls
       explore_time_s:        time in exploration (observer calls)
-      trees:                 both trees: {"start"|"goal": {q, y, J, inlier, parent, row}}
+      trees:                 both trees: {"start"|"goal": {q, y, J, inlier, parent, row, alive}}
       settings:              the settings used (a dict)
     """
 
@@ -146,7 +146,8 @@ class Plan:
             kw["solved"] = bool(z["meta_solved"])
             kw["failure_reason"] = str(z["meta_failure_reason"])
             kw["settings"] = json.loads(str(z["meta_settings_json"]))
-            kw["trees"] = {n: {k: z[f"tree_{n}_{k}"] for k in _TREE_FIELDS} for n in json.loads(str(z["meta_tree_names"]))}
+            kw["trees"] = {n: {k: z[f"tree_{n}_{k}"] for k in _TREE_FIELDS if f"tree_{n}_{k}" in z.files}  # alive: new
+                           for n in json.loads(str(z["meta_tree_names"]))}
         return cls(**kw)
 
 

@@ -79,7 +79,8 @@ class PlannerSettings:
       tree_capacity:    nodes per tree (static)
 
     Termination (any of):
-      max_rounds:       rounds (1000: about 5 % of flagship seeds need 410-440 rounds, none of 30 more than 450)
+      max_rounds:       rounds (1000: over 400 flagship plans at batch 64, median 32-36 rounds, p95 95,
+                        the most 178 for a solved plan; the one unsolved filled its tree at 688)
       max_samples:      random samples drawn (None: no limit)
       max_time_s:       wall-clock seconds after compilation (None: no limit; not reproducible)
       max_measurements: readings the planner may take through the observer, exploration and
