@@ -22,10 +22,10 @@ SEEDS = range(30)
 POINTS_PER_EDGE = 20
 SETTINGS = PlannerSettings()
 
-# The 120 plans take about 15 minutes on the 2-core CI machine (30 under load), more than the suite's
-# budget: run with VMRRT_STATISTICAL=1. Last run (k = 32, path-consistent Jacobians, 1000 rounds):
-# 29/30 and 30/30 solved at 0 % and 20 %, 30/30 at 30 % (least squares 23/30, 2 failing the
-# re-check); every robust path clean under the re-check. 13 minutes with the planned execution.
+# The 120 plans and the planned execution take about 6 minutes on the idle 2-core dev CPU (the
+# suite's own tests take 7): run with VMRRT_STATISTICAL=1. Last run (batch 64, paths re-checked with
+# path-consistent Jacobians before they are accepted): 30/30 solved at 0 %, 20 % and 30 %, every
+# path clean under the re-check; least squares at 30 %: 30/30 solved, 3 failing the re-check.
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(os.environ.get("VMRRT_STATISTICAL") != "1",
                                  reason="statistical planner runs: set VMRRT_STATISTICAL=1")]
