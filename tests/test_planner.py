@@ -356,10 +356,10 @@ def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out(
 
     stats = collections.Counter()
     trees, m = trees_with(reading)
-    assert birrt._path_holds(spec, SHORT, trees, (0, m, 0, False), stats)
+    assert birrt._path_holds(spec, SHORT, trees, (0, m, 0, False), stats) is not None
     outside = lambda q: reading(q) + np.float32(400.0)  # noqa: E731  every point right of the image
     trees, m = trees_with(outside)
-    assert not birrt._path_holds(spec, SHORT, trees, (0, m, 0, False), stats)
+    assert birrt._path_holds(spec, SHORT, trees, (0, m, 0, False), stats) is None
     assert stats["paths_rejected"] == 1 and stats["nodes_cut"] == 2
     assert trees[0].alive[:3].tolist() == [True, False, False]
     assert np.all(trees[0].search_view()[0][1:3] == CUT_Q) and np.all(np.isnan(trees[0].search_view()[1][1:3]))

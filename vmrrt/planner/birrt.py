@@ -469,7 +469,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     pending: list[tuple[int, np.ndarray]] = []
     compile_s, device_s, explore_s = 0.0, 0.0, 0.0
     rounds = samples = 0
-    solution, failure = None, None
+    solution, failure, path = None, None, None
     while solution is None:
         failure = budget.exhausted(rounds, samples, compile_s)
         if failure is not None:
@@ -565,8 +565,10 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 break
         if failure is not None:
             break
-        if solution is not None and not _path_holds(spec, st, trees, solution, stats):
-            solution = None  # an edge failed the re-check with path-consistent Jacobians: it was cut, grow on
+        if solution is not None:
+            path = _path_holds(spec, st, trees, solution, stats)
+            if path is None:
+                solution = None  # an edge failed the re-check with path-consistent Jacobians: it was cut, grow on
         if solution is None and requests:
             t = time.perf_counter()
             chosen = _choose_requests(requests, E, st.match_radius)
@@ -595,8 +597,8 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     elif failure is None:
         failure = "no solution"
     return dict(
-        trees=trees, path_nodes=path_nodes, checked=checked, failure=failure, reasons=reasons, stats=stats,
-        rounds=rounds, samples=samples, compile_s=compile_s, device_s=device_s, explore_s=explore_s, total_s=total_s,
+        trees=trees, path_nodes=path_nodes, path=path, checked=checked, failure=failure, reasons=reasons,
+        stats=stats, rounds=rounds, samples=samples, compile_s=compile_s, device_s=device_s, explore_s=explore_s, total_s=total_s,
         memory=(mq[:count].copy(), my[:count].copy()), label=label[:count].copy(),
     )
 
@@ -609,20 +611,21 @@ def _path_nodes(trees, solution) -> list[tuple[int, int]]:
     return px + py if w == 0 else (px + py)[::-1]
 
 
-def _path_holds(spec: Spec, st: PlannerSettings, trees, solution, stats) -> bool:
+def _path_holds(spec: Spec, st: PlannerSettings, trees, solution, stats) -> tuple | None:
     """Re-checks a connected path's edges with path-consistent Jacobians; cuts the first failing edge.
 
     Each tree edge passed its check with the Jacobians its ends had; ``consistent_jacobians`` may
     replace a gross estimate by a path neighbour's (as ``plan_with`` does before shortcutting), and
     an edge that fails with the replaced one is cut from its tree (the child and its subtree), so
-    that the trees grow on without it. Returns True when every edge passes.
+    that the trees grow on without it. Returns the path ``(q, y, J, swapped)`` with the consistent
+    Jacobians when every edge passes (``plan_with`` shortcuts it), else None.
     """
     nodes = _path_nodes(trees, solution)
     q, y, J = (np.stack([getattr(trees[w], f)[i] for w, i in nodes]) for f in ("q", "y", "J"))
-    J, _ = consistent_jacobians(q, y, J, spec.ns)
+    J, swapped = consistent_jacobians(q, y, J, spec.ns)
     valid = edge_checks(spec, q, y, J, [(i, i + 1) for i in range(len(q) - 1)], st)["valid"]
     if np.all(valid):
-        return True
+        return q, y, J, swapped
     k = int(np.argmin(valid))
     (wa, a), (wb, b) = nodes[k], nodes[k + 1]
     if wa == wb:  # an edge of one tree: cut its child
@@ -632,7 +635,7 @@ def _path_holds(spec: Spec, st: PlannerSettings, trees, solution, stats) -> bool
         child = (1 - w, n_y) if shared else (w, n_x)
     stats["paths_rejected"] += 1
     stats["nodes_cut"] += trees[child[0]].cut(child[1])
-    return False
+    return None
 
 
 FREE_CHUNK = 256  # memory rows per check_points call (fixed: one compilation)
@@ -735,12 +738,9 @@ def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q,
     fov = occ = np.zeros(0, np.float32)
     raw = 0
     swapped = np.zeros(0, bool)
-    if r["path_nodes"] is not None:
-        q = np.stack([trees[w].q[i] for w, i in r["path_nodes"]])
-        y = np.stack([trees[w].y[i] for w, i in r["path_nodes"]])
-        J = np.stack([trees[w].J[i] for w, i in r["path_nodes"]])
+    if r["path"] is not None:
+        q, y, J, swapped = r["path"]  # path-consistent Jacobians, every edge re-checked by solve
         raw = len(q)
-        J, swapped = consistent_jacobians(q, y, J, spec.ns)
         keep, chk = shortcut(spec, q, y, J, st)
         q, y, J = q[keep], y[keep], J[keep]
         smoothed = smooth(spec, q, y, J, st) if st.smooth else None
