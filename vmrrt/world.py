@@ -75,11 +75,13 @@ class _Camera:
 
     # ---- kinematics and projection (one configuration) -------------------------------
 
-    def _check(self, q) -> jax.Array:
-        q = jnp.asarray(q)
+    def _check(self, q) -> jax.Array | np.ndarray:
+        """q (B, nq) as given (numpy stays numpy: no device round trip for the checks), or a ValueError."""
+        xp = jnp if isinstance(q, jax.Array) else np
+        q = xp.asarray(q)
         if q.ndim != 2 or q.shape[1] != self.spec.nq:
             raise ValueError(f"q must have shape (B, {self.spec.nq}), got {tuple(q.shape)}")
-        if not isinstance(q, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(q))):
+        if not isinstance(q, jax.core.Tracer) and not bool(xp.all(xp.isfinite(q))):
             raise ValueError("q contains NaN or inf joint angles")
         return q
 
@@ -334,7 +336,8 @@ def _bucketed(fn, q: jax.Array):
     if b > 2 and 3 * bucket // 4 >= b:
         bucket = 3 * bucket // 4
     if bucket != b:
-        q = jnp.concatenate([q, jnp.repeat(q[-1:], bucket - b, axis=0)])
+        xp = jnp if isinstance(q, jax.Array) else np
+        q = xp.concatenate([q, xp.repeat(q[-1:], bucket - b, axis=0)])
     return jax.tree_util.tree_map(lambda a: a[:b], fn(q))
 
 

@@ -42,6 +42,7 @@ from vmrrt.estimate import estimate_jacobians, estimate_one
 from vmrrt.memory import Memory, knn
 from vmrrt.planner.compile_clock import compile_seconds
 from vmrrt.planner.consistency import consistent_jacobians
+from vmrrt.planner.device_state import DeviceState, ResultLayout, apply_updates
 from vmrrt.planner.plan import Plan
 from vmrrt.planner.problem import consensus, measure_motions
 from vmrrt.planner.settings import PlannerSettings
@@ -56,12 +57,14 @@ OK, REPLACED, DROPPED, NODATA, DEFERRED = 0, 1, 2, 3, 4  # status of a data poin
 _STATS: collections.Counter = collections.Counter()  # kernel traces (tests read it)
 
 
-def _params(st: PlannerSettings) -> dict:
-    """The traced numbers of the round kernel (changing them never recompiles)."""
-    names = ("step", "connect_radius", "keep_target_bias", "goal_bias", "other_tree_bias", "local_bias", "local_sigma",
-             "image_bias", "image_spread", "sample_radius", "match_radius", "image_weight", "fit_radius", "replace_radius",
-             "outlier_threshold", "outlier_min_px", "max_cond", "margin_px", "margin_rad", "min_singular")
-    return {n: np.float32(getattr(st, n)) for n in names}
+PARAMS = ("step", "connect_radius", "keep_target_bias", "goal_bias", "other_tree_bias", "local_bias", "local_sigma",
+          "image_bias", "image_spread", "sample_radius", "match_radius", "image_weight", "fit_radius", "replace_radius",
+          "outlier_threshold", "outlier_min_px", "max_cond", "margin_px", "margin_rad", "min_singular")
+
+
+def _params(st: PlannerSettings) -> np.ndarray:
+    """The traced numbers of the round kernel in ``PARAMS`` order, one vector (changing them never recompiles)."""
+    return np.array([getattr(st, n) for n in PARAMS], np.float32)
 
 
 def _statics(st: PlannerSettings) -> tuple:
@@ -199,16 +202,22 @@ def _round_kernel(spec: Spec, batch, C, FE, M, FC, E, k, estimator, n_subsets, n
         f = lambda *a: check_edge(spec, *a, th, L, True)  # noqa: E731
         return jax.vmap(f)(qa, ya, Ja, qb, yb, Jb)
 
-    def run(memory, free_rows, mark_lo, tq, ty, tJ, tn, key, box_lo, box_hi, roots, slot_q, slot_forced, slot_which, p):
+    def run(state, upd, tn, count, key, box_lo, box_hi, roots, slot_q, slot_forced, slot_which, pvec):
         _STATS["round_traces"] += 1
         B = batch
-        # 0. the point check of the rows measured since the last round (its exploration, at most E centres'
-        # motions from row mark_lo): free rows are where the sampling heads
+        p = dict(zip(PARAMS, pvec))
+        # 0. the device state takes the host's news: the rows measured since the last round (its
+        # exploration, at most E centres' motions) and the nodes added to either tree
+        state = apply_updates(state, upd)
+        memory = Memory(q=state["mq"], y=state["my"], valid=state["mv"], count=count, capacity=state["mq"].shape[0],
+                        nq=spec.nq, ny=spec.ny)
+        tq, ty, tJ = state["tq"], state["ty"], state["tJ"]
+        # ... and the point check of the new rows: free rows are where the sampling heads
         th = thresholds(p)
-        rows_new = mark_lo + jnp.arange(E * (2 * spec.nq + 1), dtype=jnp.int32)
+        rows_new = upd["rows_lo"] + jnp.arange(E * (2 * spec.nq + 1), dtype=jnp.int32)
         rn = jnp.minimum(rows_new, memory.capacity - 1)
         pv = jax.vmap(lambda q, y: check_point(spec, q, y, None, th))(memory.q[rn], memory.y[rn])
-        free_rows = free_rows.at[jnp.where(rows_new < memory.count, rn, memory.capacity)].set(pv.valid, mode="drop")
+        free_rows = state["free"].at[jnp.where(rows_new < count, rn, memory.capacity)].set(pv.valid, mode="drop")
         k_rand, k_bias, k_new, k_keep, k_img = jax.random.split(key, 5)
         other = 1 - slot_which
         k_u, k_pick, k_local = jax.random.split(k_rand, 3)
@@ -300,14 +309,16 @@ def _round_kernel(spec: Spec, batch, C, FE, M, FC, E, k, estimator, n_subsets, n
         # back to the B slots (idle connect slots write nowhere; slots without a chain are not connected)
         put = lambda fill, v: jnp.full((B,) + v.shape[1:], fill, v.dtype).at[cs].set(v, mode="drop")  # noqa: E731
         chain = {n: put(0, v) for n, v in ch.items()}
-        return dict(
+        out = dict(
             q_rand=q_rand, near=near, q_new=q_new, new=new, ext_valid=ext.valid, ext_reasons=ext.first_reasons,
             connects=put(False, clive), bnear=put(0, bnear), direct=put(False, direct & clive), chain=chain,
             chain_q=put(0.0, qc), reached=put(False, reached), chain_valid=put(False, ce.valid),
-            chain_reasons=put(0, ce.first_reasons), free=free_rows,
+            chain_reasons=put(0, ce.first_reasons),
         )
+        return dict(state, free=free_rows), layout.pack(out)
 
-    return run
+    layout = ResultLayout()
+    return run, layout
 
 
 NODE_CHUNK = 256  # tree nodes per step of the nearest-node search
@@ -347,13 +358,16 @@ _COMPILED: dict = {}
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
-def _compiled(spec: Spec, st: PlannerSettings, args) -> callable:
-    """The AOT-compiled round kernel for (spec, static settings, shapes)."""
+def _compiled(spec: Spec, st: PlannerSettings, args) -> tuple:
+    """The AOT-compiled round kernel for (spec, static settings, shapes) and its result layout.
+
+    The device state (the first argument) is donated: each round's kernel updates it in place."""
     shapes = tuple((a.shape, a.dtype) for a in jax.tree.leaves(args))
     key = (spec, _statics(st), shapes)
     if key not in _COMPILED:
-        lowered = jax.jit(_round_kernel(spec, *_statics(st))).lower(*args)
-        _COMPILED[key] = lowered.compile(CPU_OPTIONS if jax.default_backend() == "cpu" else None)
+        run, layout = _round_kernel(spec, *_statics(st))
+        lowered = jax.jit(run, donate_argnums=0).lower(*args)
+        _COMPILED[key] = lowered.compile(CPU_OPTIONS if jax.default_backend() == "cpu" else None), layout
     return _COMPILED[key]
 
 
@@ -423,14 +437,10 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     mq[:count], my[:count], mv[:count] = np.asarray(memory.q[:count]), np.asarray(memory.y[:count]), np.asarray(memory.valid[:count])
     lo, hi = spec.limits
 
-    def device_memory():
-        return Memory(q=jnp.asarray(mq), y=jnp.asarray(my), valid=jnp.asarray(mv), count=jnp.int32(count),
-                      capacity=cap, nq=spec.nq, ny=spec.ny)
-
-    dmem = device_memory()
+    dmem = Memory(q=jnp.asarray(mq), y=jnp.asarray(my), valid=jnp.asarray(mv), count=jnp.int32(count), capacity=cap,
+                  nq=spec.nq, ny=spec.ny)
     free = np.zeros(cap, bool)  # memory rows whose own reading is a free point (sampling targets)
-    _mark_free(spec, st, mq, my, free, 0, count)
-    marked = count  # rows past this are marked by the round kernel
+    _mark_free(spec, st, mq, my, free, 0, count)  # rows added later are marked by the round kernel
     key, k_init = jax.random.split(key)
     # roots: start (taught reading) and goal (taught target, obstacle predicted by the robust fit)
     ends_q = np.stack([start_q, goal_q])
@@ -463,9 +473,15 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
     reasons = collections.Counter()
     budget = _Budget(st)
     c_start = compile_seconds()  # compilation (any kernel) is excluded from the time budget
-    params = _params(st)
+    pvec = jnp.asarray(_params(st))
     roots = jnp.asarray(ends_q)
     B, E = st.batch, st.explore_per_round
+    R = E * (2 * spec.nq + 1)  # memory rows one exploration adds at most
+    M = min(st.connect_slots, B)
+    dev = DeviceState(mq, my, mv, free, trees, count, rows=R, nodes=B + M * st.connect_steps)
+    good = mv[:count] & np.all(np.isfinite(my[:count, : spec.ns]), axis=1)  # the sampling box: rows that see the target
+    seen_lo = mq[:count][good].min(0) if good.any() else None
+    seen_hi = mq[:count][good].max(0) if good.any() else None
     pending: list[tuple[int, np.ndarray]] = []
     compile_s, device_s, explore_s = 0.0, 0.0, 0.0
     rounds = samples = 0
@@ -481,24 +497,20 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
         for j, (w, q) in enumerate(pending[:B]):
             slot_q[j], slot_forced[j], slot_which[j] = q, True, w
         pending = []
-        good = mv[:count] & np.all(np.isfinite(my[:count, : spec.ns]), axis=1)
-        if good.any():
-            box_lo = np.maximum(mq[:count][good].min(0) - st.sample_margin, lo)
-            box_hi = np.minimum(mq[:count][good].max(0) + st.sample_margin, hi)
+        if seen_lo is not None:
+            box_lo = np.maximum(seen_lo - st.sample_margin, lo)
+            box_hi = np.minimum(seen_hi + st.sample_margin, hi)
         else:
             box_lo, box_hi = lo, hi
-        views = [t.search_view() for t in trees]
-        tq, ty = np.stack([v[0] for v in views]), np.stack([v[1] for v in views])
-        tJ = np.stack([t.J for t in trees])
         tn = np.array([t.n for t in trees], np.int32)
-        args = (dmem, free, np.int32(marked), tq, ty, tJ, tn, k_round, box_lo.astype(np.float32), box_hi.astype(np.float32), roots,
-                slot_q, slot_forced, slot_which, params)
-        fn = _compiled(spec, st, args)
+        args = (dev.state, dev.updates(), tn, np.int32(count), k_round, box_lo.astype(np.float32), box_hi.astype(np.float32),
+                roots, slot_q, slot_forced, slot_which, pvec)
+        fn, layout = _compiled(spec, st, args)
         compile_s = compile_seconds() - c_start
         t = time.perf_counter()
-        out = jax.device_get(fn(*args))
+        dev.state, packed = fn(*args)
+        out = layout.unpack(jax.device_get(packed))
         device_s += time.perf_counter() - t
-        free, marked = out["free"], count
         rounds += 1
         samples += int(B - slot_forced.sum())
         requests: list[tuple[int, np.ndarray, bool]] = []
@@ -569,6 +581,7 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
             path = _path_holds(spec, st, trees, solution, stats)
             if path is None:
                 solution = None  # an edge failed the re-check with path-consistent Jacobians: it was cut, grow on
+                dev.resend_trees()
         if solution is None and requests:
             t = time.perf_counter()
             chosen = _choose_requests(requests, E, st.match_radius)
@@ -584,10 +597,15 @@ def solve(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goa
                 if ey.shape[1] != spec.ny:
                     raise ValueError(f"observer returned readings of width {ey.shape[1]}, the spec says ny={spec.ny}")
                 mq[count:count + n], my[count:count + n], mv[count:count + n] = eq, ey, np.all(np.isfinite(eq), 1)
-                count += n  # the next round's kernel marks the new rows free or not
+                dev.rows_added(count, n)  # the next round's kernel writes them in and marks them free or not
+                good = mv[count:count + n] & np.all(np.isfinite(ey[:, : spec.ns]), axis=1)
+                if good.any():
+                    g_lo, g_hi = eq[good].min(0), eq[good].max(0)
+                    seen_lo = g_lo if seen_lo is None else np.minimum(seen_lo, g_lo)
+                    seen_hi = g_hi if seen_hi is None else np.maximum(seen_hi, g_hi)
+                count += n
                 stats["measurements"] += n
                 stats["exploratory_motions"] += n
-                dmem = device_memory()
                 pending = [(w, np.asarray(q, np.float32)) for w, q in chosen] + pending  # explored first
             explore_s += time.perf_counter() - t
     total_s = time.perf_counter() - t_start
