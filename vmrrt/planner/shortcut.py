@@ -15,16 +15,24 @@ from vmrrt.planner.settings import PlannerSettings
 from vmrrt.types import Spec
 from vmrrt.validity import check_edges
 
-BUCKET = 256  # edges per check_edges call (fixed: one compilation)
+BUCKET = 256  # edges per check_edges call at most
+MIN_BUCKET = 16  # fewest edges per call: calls pad to a power of two in [MIN_BUCKET, BUCKET] (5 compilations)
+
+
+def _bucket(n: int) -> int:
+    return min(BUCKET, max(MIN_BUCKET, 1 << (n - 1).bit_length()))
 
 
 def edge_checks(spec: Spec, q, y, J, pairs, st: PlannerSettings) -> dict[str, np.ndarray]:
-    """Validity and margins of the edges ``pairs`` (E, 2) between waypoints, in fixed-size calls."""
+    """Validity and margins of the edges ``pairs`` (E, 2) between waypoints, in calls of a few fixed sizes.
+
+    A path's ~15 edges are one call of 16, not of 256 (the re-check, shortcut and smoothing check
+    each cost a sixteenth)."""
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     out = {n: [] for n in ("valid", "fov_margin", "occlusion_margin", "joint_margin", "reasons")}
     for c in range(0, len(pairs), BUCKET):
         p = pairs[c:c + BUCKET]
-        pad = np.concatenate([p, np.repeat(p[:1], BUCKET - len(p), 0)])
+        pad = np.concatenate([p, np.repeat(p[:1], _bucket(len(p)) - len(p), 0)])
         a, b = pad[:, 0], pad[:, 1]
         e = check_edges(spec, q[a], y[a], J[a], q[b], y[b], J[b], L=st.L, margin_px=st.margin_px,
                         margin_rad=st.margin_rad, min_singular=st.min_singular, singular=True)
