@@ -16,6 +16,7 @@ per-plan times are then those of one process on ``cores/W`` cores, beside W - 1 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -52,10 +53,13 @@ def main(argv=None):
     ap.add_argument("--variant-seeds", type=int, default=None, help="seeds per variant and level (default: --seeds)")
     ap.add_argument("--no-flagship", action="store_true", help="only the generated variants")
     ap.add_argument("--max-rounds", type=int, default=None)
+    ap.add_argument("--set", nargs="+", default=[], metavar="NAME=VALUE",
+                    help="PlannerSettings overrides, e.g. --set batch=256 fit_slots=128 (recorded in the JSON)")
     ap.add_argument("--tag", default="")
     ap.add_argument("--workers", type=int, default=1, help="processes sharing the seeds (each pinned to cores/W cores)")
     args = ap.parse_args(argv)
-    st = PlannerSettings() if args.max_rounds is None else PlannerSettings(max_rounds=args.max_rounds)
+    overrides = _overrides(args.set, args.max_rounds)
+    st = PlannerSettings(**overrides)
     scenes = [] if args.no_flagship else [os.path.join(ROOT, "scenes", "wam_occlusion.xml")]
     if args.variants:
         from vmrrt.scenegen import generate
@@ -70,7 +74,7 @@ def main(argv=None):
         scene = vmrrt.load_scene(path)
         n_seeds = args.seeds if scene.name == "wam_occlusion" or args.variant_seeds is None else args.variant_seeds
         for outliers in args.outliers:
-            job = (path, outliers, args.noise, args.max_rounds)
+            job = (path, outliers, args.noise, overrides)
             if args.workers > 1:
                 shares = [(job, list(range(w, n_seeds, args.workers)), w, args.workers) for w in range(args.workers)]
                 with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
@@ -97,6 +101,24 @@ def main(argv=None):
                               summary=table, trials=trials))
 
 
+def _overrides(pairs: list[str], max_rounds: int | None) -> dict:
+    """``NAME=VALUE`` pairs as PlannerSettings keyword arguments, typed by the field's default."""
+    out = {} if max_rounds is None else {"max_rounds": max_rounds}
+    fields = {f.name: f for f in dataclasses.fields(PlannerSettings)}
+    for pair in pairs:
+        name, _, value = pair.partition("=")
+        if name not in fields or not value:
+            raise SystemExit(f"--set takes NAME=VALUE with a PlannerSettings field, got {pair!r}")
+        default = fields[name].default
+        if isinstance(default, bool):
+            out[name] = value.lower() in ("1", "true", "yes")
+        elif isinstance(default, str):
+            out[name] = value
+        else:  # int, float, or None (max_samples: int, max_time_s: float)
+            out[name] = int(value) if isinstance(default, int) or value.isdigit() else float(value)
+    return out
+
+
 def _row(name: str, outliers: float, rows: list[dict], cold_s: float, cold_compile_s: float) -> dict:
     """One summary row: success with its Wilson interval, plan time of the solved plans, samples/s, device share."""
     ok = [r for r in rows if r["solved"]]
@@ -121,8 +143,8 @@ def _plans(job, seeds, on_row=None) -> tuple[float, float, list[dict]]:
     """A cold plan (seed 10000: compilation), then one plan per seed: (cold_s, cold compile_s, rows).
 
     ``on_row(rows)`` is called with the rows so far after every plan."""
-    path, outliers, noise, max_rounds = job
-    st = PlannerSettings() if max_rounds is None else PlannerSettings(max_rounds=max_rounds)
+    path, outliers, noise, overrides = job
+    st = PlannerSettings(**overrides)
     scene = vmrrt.load_scene(path)
     t = time.perf_counter()
     cold = vmrrt.plan(scene, seed=10_000, outlier_ratio=outliers, noise_px=noise, settings=st)
