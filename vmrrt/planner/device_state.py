@@ -29,7 +29,7 @@ def apply_updates(state: dict, upd: dict) -> dict:
 
     return dict(state, mq=state["mq"].at[rows].set(upd["rows_q"], mode="drop"),
                 my=state["my"].at[rows].set(upd["rows_y"], mode="drop"),
-                mv=state["mv"].at[rows].set(jnp.all(jnp.isfinite(upd["rows_q"]), axis=1), mode="drop"),
+                mv=state["mv"].at[rows].set(upd["rows_v"], mode="drop"),
                 tq=nodes(state["tq"], upd["node_q"]), ty=nodes(state["ty"], upd["node_y"]),
                 tJ=nodes(state["tJ"], upd["node_J"]))
 
@@ -48,7 +48,7 @@ class DeviceState:
 
     def __init__(self, mq, my, mv, free, trees, count: int, rows: int, nodes: int):
         self.trees, self.R, self.U = trees, int(rows), int(nodes)
-        self._mq, self._my = mq, my
+        self._mq, self._my, self._mv = mq, my, mv
         self.rows_lo, self.rows_n = int(count), 0
         # copies: a donated device buffer must never alias the host's numpy memory
         self.state = jax.device_put(dict(mq=mq.copy(), my=my.copy(), mv=mv.copy(), free=free.copy(), **self._views()))
@@ -78,7 +78,8 @@ class DeviceState:
         rows_q = np.zeros((self.R, nq), np.float32)
         rows_y = np.full((self.R, ny), np.nan, np.float32)
         lo, n = self.rows_lo, self.rows_n
-        rows_q[:n], rows_y[:n] = self._mq[lo:lo + n], self._my[lo:lo + n]
+        rows_v = np.zeros(self.R, bool)
+        rows_q[:n], rows_y[:n], rows_v[:n] = self._mq[lo:lo + n], self._my[lo:lo + n], self._mv[lo:lo + n]
         cap = self.trees[0].capacity
         new = [(w, i) for w, t in enumerate(self.trees) for i in range(self.sent[w], t.n)]
         if len(new) > self.U:
@@ -93,7 +94,7 @@ class DeviceState:
             at[j], node_q[j], node_y[j], node_J[j] = w * cap + i, t.q[i], t.y[i], t.J[i]
         self.sent = [t.n for t in self.trees]
         self.rows_lo, self.rows_n = lo + n, 0
-        return dict(rows_q=rows_q, rows_y=rows_y, rows_lo=np.int32(lo), rows_n=np.int32(n), node_at=at,
+        return dict(rows_q=rows_q, rows_y=rows_y, rows_v=rows_v, rows_lo=np.int32(lo), rows_n=np.int32(n), node_at=at,
                     node_q=node_q, node_y=node_y, node_J=node_J)
 
 
