@@ -142,6 +142,8 @@ def test_invalid_inputs_refused(flagship):
                   start_q=np.full(spec.nq, np.nan), goal_q=problem.goal_q, settings=SHORT)
     with pytest.raises(ValueError, match="unknown estimator"):
         PlannerSettings(estimator="median")
+    with pytest.raises(ValueError, match="grow_L must be in"):
+        PlannerSettings(grow_L=17)  # coarser than the path check
     # a goal image that the obstacle covers is refused before planning, with its reason
     occluded = problem.goal_s.copy()
     o = np.asarray(problem.memory.y[5:10, spec.ns:]).reshape(5, -1, 2)  # the goal's teaching readings
@@ -168,10 +170,12 @@ def _solved_path(problem, st):
     assert len(set(rows)) == len(rows), "no data point twice"
     for a, b in zip(rows[:-1], rows[1:]):
         assert (a, b) in r["checked"] or (b, a) in r["checked"], f"edge {a}-{b} was never checked"
-    # the assembled path re-checked as a whole with its own Jacobians
-    q = np.stack([trees[w].q[i] for w, i in r["path_nodes"]])
-    y = np.stack([trees[w].y[i] for w, i in r["path_nodes"]])
-    J = np.stack([trees[w].J[i] for w, i in r["path_nodes"]])
+    # the assembled path, as solve returns it (path-consistent Jacobians), passes the fine check at
+    # L points, although the trees grew with the coarse one at grow_L
+    q, y, J, _ = r["path"]
+    np.testing.assert_array_equal(q, np.stack([trees[w].q[i] for w, i in r["path_nodes"]]))
+    np.testing.assert_array_equal(y, np.stack([trees[w].y[i] for w, i in r["path_nodes"]]))
+    assert st.grow_L < st.L
     e = vmrrt.check_edges(problem.spec, q[:-1], y[:-1], J[:-1], q[1:], y[1:], J[1:], L=st.L, margin_px=st.margin_px,
                           margin_rad=st.margin_rad, min_singular=st.min_singular, singular=True)
     assert bool(np.all(np.asarray(e.valid)))

@@ -12,7 +12,8 @@ everything the host needs to grow both trees:
    matched ends need a fit (most land where no data is yet): the first ``fit_slots`` are
    fitted, further ones are deferred to the next round;
 3. the edge check from the nearest node to the new data point (readings predicted by both
-   ends' Jacobians, validity with reasons at ``L`` points);
+   ends' Jacobians, validity with reasons at ``grow_L`` points; the connected path is
+   re-checked at ``L`` before it is returned);
 4. for the first ``connect_slots`` extensions that passed, the connect chain of the other
    tree: up to ``connect_steps`` steps from its nearest node towards the new data point, each
    step a labelled data point (``connect_fit_slots`` fits for all chains; a step left without
@@ -70,7 +71,7 @@ def _params(st: PlannerSettings) -> np.ndarray:
 def _statics(st: PlannerSettings) -> tuple:
     M = min(st.connect_slots, st.batch)
     return (st.batch, st.connect_steps, min(st.fit_slots, st.batch), M, min(st.connect_fit_slots, M * st.connect_steps),
-            st.explore_per_round, st.k, st.estimator, st.n_subsets, st.n_iter, st.L)
+            st.explore_per_round, st.k, st.estimator, st.n_subsets, st.n_iter, st.grow_L)
 
 
 def _round_kernel(spec: Spec, batch, C, FE, M, FC, E, k, estimator, n_subsets, n_iter, L):

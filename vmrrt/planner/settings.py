@@ -66,7 +66,11 @@ class PlannerSettings:
       margin_px:        pixel safety margin, field of view and occlusion
       margin_rad:       joint-limit safety margin, rad
       min_singular:     smallest singular value of the target Jacobian, px/rad
-      L:                points per edge check, both ends included (static)
+      L:                points per edge check of the path, both ends included (static): every edge
+                        of a returned path, shortcut and smoothed waypoints included, passed it
+      grow_L:           points per edge check while the trees grow (static, 2 <= grow_L <= L): lazy
+                        checking (as OMPL's LazyRRT) - a coarse check per round, the fine one at ``L``
+                        on the connected path, whose failing edge is cut and the trees grow on
 
     Exploration and memory:
       explore_per_round: exploration centres measured per round at most (static: observer batch)
@@ -131,6 +135,7 @@ class PlannerSettings:
     margin_rad: float = 0.05
     min_singular: float = 1.0
     L: int = 16
+    grow_L: int = 8
 
     explore_per_round: int = 16
     explore_delta: float = 0.02
@@ -170,6 +175,8 @@ class PlannerSettings:
             raise ValueError(f"settings.goal_bias must be in [0, 1], got {self.goal_bias}")
         if self.L < 2:
             raise ValueError(f"settings.L must be >= 2 (points per edge), got {self.L}")
+        if not 2 <= self.grow_L <= self.L:
+            raise ValueError(f"settings.grow_L must be in [2, L={self.L}] (points per edge while growing), got {self.grow_L}")
         if self.margin_px < 0 or self.margin_rad < 0 or self.min_singular < 0:
             raise ValueError("settings.margin_px, margin_rad and min_singular must be >= 0")
         if self.smooth_radius < 0 or self.smooth_weight < 0:
