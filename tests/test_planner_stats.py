@@ -23,9 +23,10 @@ POINTS_PER_EDGE = 20
 SETTINGS = PlannerSettings()
 
 # The 120 plans and the planned execution take about 6 minutes on the idle 2-core dev CPU (the
-# suite's own tests take 7): run with VMRRT_STATISTICAL=1. Last run (batch 64, paths re-checked with
-# path-consistent Jacobians before they are accepted): 30/30 solved at 0 %, 20 % and 30 %, every
-# path clean under the re-check; least squares at 30 %: 30/30 solved, 3 failing the re-check.
+# suite's own tests take 7): run with VMRRT_STATISTICAL=1. Last run (batch 64, trees grown with the
+# coarse grow_L = 8 edge check, paths re-checked at L = 16 with path-consistent Jacobians before they
+# are accepted): 30/30 solved at 0 % and 20 %, 29/30 at 30 %, every path clean under the re-check;
+# least squares at 30 %: 30/30 solved, 6 failing the re-check.
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(os.environ.get("VMRRT_STATISTICAL") != "1",
                                  reason="statistical planner runs: set VMRRT_STATISTICAL=1")]
