@@ -370,3 +370,39 @@ def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out(
     assert trees[0].add(7, np.zeros(4), y0, J, True, 0) == -1, "a cut data point does not re-enter its tree"
     with pytest.raises(ValueError, match="root"):
         trees[0].cut(0)
+
+
+def test_lazy_checking_an_edge_the_coarse_check_passes_fails_the_path_recheck_and_is_cut():
+    """The trees grow with the ``grow_L``-point check; ``_path_holds`` re-checks the path at ``L``.
+
+    The two ends' models disagree along joint 0 (J = base +- E), so the predicted readings bulge by
+    ``2 t (1 - t) E dq`` towards the right image border: 195.9 px at the coarse points nearest the
+    middle (t = 3/7), 199.1 px at the fine ones (t = 7/15). Point 1 starts 207.5 px from the border
+    (safety margin 10 px): 11.6 px left at 8 points, 8.4 px at 16.
+    """
+    from vmrrt.planner.tree import Tree
+
+    spec, st = PIN_SPEC, SHORT
+    assert (st.grow_L, st.L) == (8, 16)
+    base = np.vstack([np.eye(4), np.eye(4)]).astype(np.float32) * 200.0  # px/rad
+    E = np.zeros((8, 4), np.float32)
+    E[0::2, 0] = 4000.0  # every u row, joint 0
+    Ja, Jb = base + E, base - E
+    dq = np.array([0.1, 0, 0, 0], np.float32)
+    ya = np.array([300, 220, 640 - 207.5, 220, 330, 270, 360, 270], np.float32)
+    yb = ya + base @ dq
+    e = {L: jax.tree.map(np.asarray, vmrrt.check_edges(spec, np.zeros((1, 4)), ya[None], Ja[None], dq[None], yb[None], Jb[None],
+                                                          L=L, margin_px=st.margin_px, margin_rad=st.margin_rad,
+                                                          min_singular=st.min_singular, singular=True))
+         for L in (st.grow_L, st.L)}
+    assert bool(e[st.grow_L].valid[0]) and not bool(e[st.L].valid[0])
+    np.testing.assert_allclose(e[st.grow_L].fov_margin[0], 207.5 - 400 * 24 / 49, atol=0.05)
+    np.testing.assert_allclose(e[st.L].fov_margin[0], 207.5 - 400 * 112 / 225, atol=0.05)
+    start, goal = Tree(8, 4, 8, 8), Tree(8, 4, 8, 8)
+    start.add(-1, np.zeros(4, np.float32), ya, Ja, True, -1)
+    m = start.add(7, dq, yb, Jb, True, 0)  # the edge the coarse check passed
+    dg = np.array([0, 0.05, 0, 0], np.float32)
+    goal.add(-2, dq + dg, yb + Jb @ dg, Jb, True, -1)  # a consistent, clean connection
+    stats = collections.Counter()
+    assert birrt._path_holds(spec, st, [start, goal], (0, m, 0, False), stats) is None
+    assert stats["paths_rejected"] == 1 and stats["nodes_cut"] == 1 and not start.alive[m]
