@@ -83,8 +83,8 @@ class PlannerSettings:
       tree_capacity:    nodes per tree (static)
 
     Termination (any of):
-      max_rounds:       rounds (1000: over 400 flagship plans at batch 64, median 32-36 rounds, p95 95,
-                        the most 178 for a solved plan; the one unsolved filled its tree at 688)
+      max_rounds:       rounds (1000: over 400 flagship plans at batch 64, median 33-36 rounds, p95 88,
+                        the most 182 for a solved plan; of the two unsolved, one filled its tree at 693)
       max_samples:      random samples drawn (None: no limit)
       max_time_s:       wall-clock seconds after compilation (None: no limit; not reproducible)
       max_measurements: readings the planner may take through the observer, exploration and
