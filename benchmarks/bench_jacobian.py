@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vmrrt.estimate import estimate_jacobians
-from vmrrt.jacobian import N_SCORE
-from vmrrt.memory import Memory, _group_size
+from vmrrt.model_free.estimate import estimate_jacobians
+from vmrrt.model_free.jacobian import N_SCORE
+from vmrrt.model_free.memory import Memory, _group_size
 
 NQ, NY = 4, 24
 N_SUBSETS, N_ITER, N_RESCALE = 16, 8, 3

@@ -29,7 +29,7 @@ import jax
 import numpy as np
 
 import vmrrt
-from vmrrt.planner import PlannerSettings
+from vmrrt.model_free.planner import PlannerSettings
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -62,7 +62,7 @@ def main(argv=None):
     st = PlannerSettings(**overrides)
     scenes = [] if args.no_flagship else [os.path.join(ROOT, "scenes", "wam_occlusion.xml")]
     if args.variants:
-        from vmrrt.scenegen import generate
+        from vmrrt.world.scenegen import generate
 
         tmp = tempfile.mkdtemp()
         scenes += [generate(v, tmp)[0].path for v in range(args.variants)]

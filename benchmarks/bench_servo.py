@@ -1,4 +1,4 @@
-"""Throughput of the UVS closed loop (vmrrt.servo): servo steps per second, observer included.
+"""Throughput of the UVS closed loop (vmrrt.model_free.servo): servo steps per second, observer included.
 
 B parallel direct-UVS rollouts of T control steps on the flagship scene (0.5 px noise, 20 %
 outliers), one shared 2-waypoint plan from the baseline's exploratory motions, with the joint
@@ -33,9 +33,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vmrrt import servo
-from vmrrt.scene import load_scene
-from vmrrt.world import World
+from vmrrt.model_free import servo
+from vmrrt.world.scene import load_scene
+from vmrrt.world.camera import World
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from vmrrt.types import Spec
-from vmrrt.validity import check_edges, check_points
+from vmrrt.model_free.validity import check_edges, check_points
 
 SPEC = Spec(q_low=(-2.6, -2.0, -2.8, -0.9), q_high=(2.6, 2.0, 2.8, 3.1), image_size=(640, 480), ntarget=4, nobstacle=8)
 

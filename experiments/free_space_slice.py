@@ -25,10 +25,11 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from vmrrt.scene import load_scene  # noqa: E402
+from vmrrt.world.scene import load_scene  # noqa: E402
 from vmrrt.types import Reason  # noqa: E402
-from vmrrt.validity import UNDECIDED_PX, check_points  # noqa: E402
-from vmrrt.world import World  # noqa: E402
+from vmrrt.model_free.validity import UNDECIDED_PX, check_points  # noqa: E402
+from vmrrt.world.camera import World  # noqa: E402
+from vmrrt.world.grade import target_in_view  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Display classes (name, colour); a point with several reasons shows the first of PRIORITY.
@@ -82,9 +83,7 @@ def in_view_window(world, start_q, joints, lo, hi, n, pad=0.25):
     spec = world.spec
     r0, r1 = (lo[joints[0]], hi[joints[0]]), (lo[joints[1]], hi[joints[1]])
     q = slice_q(start_q, joints, r0, r1, n)
-    f = np.asarray(world.features(q)).reshape(len(q), spec.npts, 2)[:, : spec.ntarget]
-    w, h = spec.image_size
-    seen = np.all(np.isfinite(f).all(-1) & (f[..., 0] >= 0) & (f[..., 0] <= w) & (f[..., 1] >= 0) & (f[..., 1] <= h), 1)
+    seen = target_in_view(np.asarray(world.features(q)), spec)
     if not seen.any():
         return r0, r1
     out = []
@@ -100,12 +99,10 @@ def ground_truth(world: World, q: np.ndarray, margin_rad: float) -> np.ndarray:
     """True reason bits: JOINT_LIMIT, FOV (a target point behind or outside the image), OCCLUSION (3D)."""
     spec = world.spec
     lo, hi = spec.limits
-    f = np.asarray(world.features(q)).reshape(len(q), spec.npts, 2)[:, : spec.ntarget]
-    w, h = spec.image_size
-    inside = np.isfinite(f).all(-1) & (f[..., 0] >= 0) & (f[..., 0] <= w) & (f[..., 1] >= 0) & (f[..., 1] <= h)
+    inside = target_in_view(np.asarray(world.features(q)), spec)
     _, by_obstacle = world.occlusion(q)
     bits = np.where(np.min(np.minimum(q - lo, hi - q), 1) < margin_rad, int(Reason.JOINT_LIMIT), 0)
-    bits |= np.where(~inside.all(1), int(Reason.FOV), 0)
+    bits |= np.where(~inside, int(Reason.FOV), 0)
     bits |= np.where(np.asarray(by_obstacle)[:, : spec.ntarget].any(1), int(Reason.OCCLUSION), 0)
     return bits
 

@@ -10,7 +10,8 @@ obstacle rows with enough readings), graded against ``World.jacobian``.
   python experiments/jacobian_vs_outliers.py --quick    # 2 seeds, 2e3 samples, 64 queries
 
 Writes one JSON row per (seed, ratio, estimator) with its settings, a percentile summary,
-and a PNG (median and interquartile band over seeds) under ``results/``.
+and a PNG (median and interquartile band over seeds) under ``experiments/results/`` (the README shows
+its copy in ``docs/``).
 """
 
 from __future__ import annotations
@@ -27,10 +28,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from vmrrt.estimate import estimate_jacobians  # noqa: E402
-from vmrrt.memory import Memory  # noqa: E402
-from vmrrt.scene import load_scene  # noqa: E402
-from vmrrt.world import World  # noqa: E402
+from vmrrt.model_free.estimate import estimate_jacobians  # noqa: E402
+from vmrrt.model_free.memory import Memory  # noqa: E402
+from vmrrt.world.scene import load_scene  # noqa: E402
+from vmrrt.world.camera import World  # noqa: E402
 
 ESTIMATORS = ("ls", "huber", "tukey")
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -70,7 +71,7 @@ def main(argv=None):
     p.add_argument("--k", type=int, default=32)
     p.add_argument("--noise", type=float, default=0.5)
     p.add_argument("--quick", action="store_true", help="2 seeds, 2000 samples, 64 queries")
-    p.add_argument("--out-dir", default=os.path.join(ROOT, "results"))
+    p.add_argument("--out-dir", default=os.path.join(ROOT, "experiments", "results"))
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.memory, a.queries = 2, 2000, 64

@@ -7,8 +7,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's offscreen renderer; must b
 import numpy as np
 import pytest
 
-from vmrrt.scene import load_scene
-from vmrrt.world import World
+from vmrrt.world.scene import load_scene
+from vmrrt.world.camera import World
 
 SCENES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
 FLAGSHIP = os.path.join(SCENES, "wam_occlusion.xml")

@@ -1,8 +1,8 @@
 """Slow, obviously correct float64 NumPy references for the Jacobian estimators, and a synthetic camera.
 
-The reference fit follows the documented algorithm of ``vmrrt.jacobian.fit`` with plain
+The reference fit follows the documented algorithm of ``vmrrt.model_free.jacobian.fit`` with plain
 loops over points, subsets, iterations and neighbours; it takes the minimal subsets
-as an argument (drawn by ``vmrrt.jacobian.subset_indices``) so both see the same ones.
+as an argument (drawn by ``vmrrt.model_free.jacobian.subset_indices``) so both see the same ones.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def _weight(estimator, u):
 
 
 def reference_fit(estimator, dq, y, valid, subsets=None, n_iter=8, n_rescale=3, min_scale=0.5, n_score=16):
-    """Float64 loop reference of ``vmrrt.jacobian.fit``.
+    """Float64 loop reference of ``vmrrt.model_free.jacobian.fit``.
 
     Returns a dict: J (ny, nq), y0 (ny,), weights (K, npts), scale (npts,), point_ok (npts,).
     """

@@ -1,4 +1,4 @@
-"""Slow, obviously correct float64 NumPy reference of the UVS rollout law (vmrrt.servo).
+"""Slow, obviously correct float64 NumPy reference of the UVS rollout law (vmrrt.model_free.servo).
 
 Plain loops over steps and points, same law, same gates, same Broyden secant. The readings are
 given (the kernel's recorded ones), so the comparison isolates the law from the camera.

@@ -7,7 +7,7 @@ import types
 import pytest
 
 from conftest import FLAGSHIP
-from vmrrt import cli
+from vmrrt.app import cli
 
 
 @pytest.fixture
@@ -48,6 +48,6 @@ def test_scene_prints_spec(vmrrt):
 
 
 def test_installed_command_fails_without_traceback():
-    r = subprocess.run([sys.executable, "-m", "vmrrt.cli", "scene", "/no/such/file.xml"],
+    r = subprocess.run([sys.executable, "-m", "vmrrt", "scene", "/no/such/file.xml"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and r.stderr.strip().startswith("vmrrt: error:") and "Traceback" not in r.stderr

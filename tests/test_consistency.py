@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vmrrt.planner.consistency import GROSS_PX, consistent_jacobians, prediction_error
+from vmrrt.model_free.planner.consistency import GROSS_PX, consistent_jacobians, prediction_error
 
 
 def _path(K=8, seed=0):

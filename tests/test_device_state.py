@@ -3,8 +3,8 @@
 import jax
 import numpy as np
 
-from vmrrt.planner.device_state import DeviceState, ResultLayout, apply_updates
-from vmrrt.planner.tree import Tree
+from vmrrt.model_free.planner.device_state import DeviceState, ResultLayout, apply_updates
+from vmrrt.model_free.planner.tree import Tree
 
 CAP, TCAP, NQ, NY, NS = 64, 16, 4, 12, 8
 _apply = jax.jit(apply_updates)

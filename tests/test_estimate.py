@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from reference_jacobian import NQ, NY, corrupt, synthetic_features
-from vmrrt import estimate as est_mod
-from vmrrt.estimate import estimate_jacobians, estimate_one
-from vmrrt.jacobian import MIN_SCALE_PX
-from vmrrt.memory import Memory
+
+from vmrrt.model_free.compile_clock import compile_count
+from vmrrt.model_free.estimate import estimate_jacobians, estimate_one
+from vmrrt.model_free.jacobian import MIN_SCALE_PX
+from vmrrt.model_free.memory import Memory
 
 K = 32
 _features = jax.jit(jax.vmap(synthetic_features))
@@ -79,12 +80,11 @@ def test_chunking_and_vmap_equal_a_loop(synthetic):
 
 def test_appending_does_not_recompile(synthetic):
     mem, q, y, queries = synthetic
-    run = est_mod._compiled(K, "huber", 16, 8, 1024, None, est_mod.N_SCORE)
-    before = run._cache_size()
-    e1 = estimate_jacobians(mem, queries, k=K, estimator="huber")
     grown = mem.add(q[:100] + 1e-4, y[:100])
+    e1 = estimate_jacobians(mem, queries, k=K, estimator="huber")
+    before = compile_count()
     e2 = estimate_jacobians(grown, queries, k=K, estimator="huber", radius=0.5)
-    assert run._cache_size() == before + 1  # one compilation for both memories and radii
+    assert compile_count() == before  # one compilation serves both memories and radii
     assert int(grown.count) == int(mem.count) + 100 and e1.J.shape == e2.J.shape
 
 
@@ -137,7 +137,7 @@ def standard(flagship, world):
     The centre is the point of the start-goal segment where the whole target (and most
     obstacle corners) is delivered. One observe call per world, all of the same batch size.
     """
-    from vmrrt.world import World
+    from vmrrt.world.camera import World
 
     scene, clean = flagship, world  # the session's scene and noise-free world (tests/conftest.py)
     nq, nt = scene.spec.nq, scene.spec.ntarget

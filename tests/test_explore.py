@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from reference_jacobian import NQ, NY, synthetic_features
-from vmrrt.explore import explore, motions
+from vmrrt.model_free.explore import explore, motions
 
 _FD_TOL = 1e-2  # relative: central differences at delta = 1e-3 rad in float32 pixels
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import reference_validity as ref
 
-from vmrrt.geometry import convex_hull, polygon_area, signed_distance, smallest_singular_value
+from vmrrt.model_free.geometry import convex_hull, polygon_area, signed_distance, smallest_singular_value
 
 # float32 in image coordinates (|u|, |v| < 1e3 px, centred on the target first): the
 # issue's bar is 1e-3 px; observed errors are ~1e-4 px.

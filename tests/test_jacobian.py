@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from reference_jacobian import NQ, NY, corrupt, reference_broyden, reference_fit, synthetic_features
-from vmrrt.jacobian import MIN_SCALE_PX, broyden, fit, fit_huber, fit_ls, fit_tukey, subset_indices
+from vmrrt.model_free.jacobian import MIN_SCALE_PX, broyden, fit, fit_huber, fit_ls, fit_tukey, subset_indices
 
 K = 32
 _REF_TOL = 2e-3  # relative: float32 normal equations vs float64 solves on unit-scaled offsets

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from vmrrt.world import World
+from vmrrt.world.camera import World
 
 N = 20000            # readings per statistic; standard errors are ~0.3-0.5 % of p
 OUTLIER_RATIO = 0.3

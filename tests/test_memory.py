@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vmrrt.memory import Memory, knn, knn_reference
+from vmrrt.model_free.compile_clock import compile_count
+from vmrrt.model_free.memory import Memory, knn, knn_reference
 
 NQ, NY = 4, 6
 
@@ -64,9 +65,11 @@ def test_add_under_jit_drops_overflow_and_does_not_recompile():
     mem = Memory.create(5, NQ, NY)
     add = jax.jit(lambda m, q, y: m.add(q, y))
     ones = jnp.ones((2, NQ)), jnp.ones((2, NY))
-    for _ in range(4):
+    mem = add(mem, *ones)
+    before = compile_count()
+    for _ in range(3):
         mem = add(mem, *ones)
-    assert add._cache_size() == 1  # same shapes every time: one compilation
+    assert compile_count() == before  # same shapes every time: one compilation
     assert int(mem.count) == 5 and bool(np.all(mem.valid))
 
 

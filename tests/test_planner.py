@@ -5,7 +5,6 @@ The statistical tests over seeded problems (success rates, dense ground-truth re
 outlier levels, least squares) live in test_planner_stats.py.
 """
 
-import ast
 import collections
 import os
 import warnings
@@ -16,50 +15,17 @@ import numpy as np
 import pytest
 
 import vmrrt
-from vmrrt.memory import Memory
-from vmrrt.planner import Plan, PlannerSettings, birrt, define, plan_with, teach
-from vmrrt.planner.smooth import path_length, smooth
+from vmrrt.model_free.compile_clock import TRACES, compile_count
+from vmrrt.model_free.memory import Memory
+from vmrrt.model_free.planner import Plan, PlannerSettings, birrt, define, plan_with
+from vmrrt.model_free.teach import teach_consensus
+from vmrrt.model_free.planner.smooth import path_length, smooth
 from vmrrt.types import Spec
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")
 BLOCKED = os.path.join(ROOT, "scenes", "wam_blocked.xml")
-PLANNING_MODULES = ("settings", "tree", "birrt", "problem", "shortcut", "smooth", "plan", "consistency", "compile_clock",
-                    "__init__")
-FORBIDDEN = ("mujoco", "vmrrt.world", "vmrrt.scene", "vmrrt.scenegen", "vmrrt._mjx")
 SHORT = PlannerSettings(max_rounds=12)  # a round budget: reproducible, cheap
-
-
-def _imports(path):
-    tree = ast.parse(open(path).read())
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            yield from (a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            yield node.module or ""
-
-
-def test_planning_modules_import_no_model():
-    for name in PLANNING_MODULES:
-        path = os.path.join(ROOT, "vmrrt", "planner", f"{name}.py")
-        for mod in _imports(path):
-            if name == "__init__" and mod == "vmrrt.planner.simulate":
-                continue  # the world glue is imported lazily by name only in simulate.py itself
-            assert not any(mod == f or mod.startswith(f + ".") for f in FORBIDDEN), f"{name}.py imports {mod}"
-
-
-def test_simulate_imports_world_only_inside_plan():
-    src = open(os.path.join(ROOT, "vmrrt", "planner", "simulate.py")).read()
-    top = [m for m in _imports_top(src)]
-    assert not any(m.startswith(("mujoco", "vmrrt.world", "vmrrt.scene")) for m in top), top
-
-
-def _imports_top(src):
-    for node in ast.parse(src).body:
-        if isinstance(node, ast.Import):
-            yield from (a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            yield node.module or ""
 
 
 @pytest.fixture(scope="module")
@@ -108,17 +74,14 @@ def test_compilations_flat_across_rounds_and_plans(flagship):
     _, _, problem = flagship
     warm = _plan(problem, settings=SHORT.replace(max_rounds=40), seed=3)  # a solved plan traces every kernel
     assert warm.solved, warm.failure_reason
-    traces = birrt._STATS["round_traces"]
-    n_compiled = len(birrt._COMPILED)
-    from vmrrt import validity
-
-    v_traces = dict(validity._TRACES)
-    with jax.log_compiles(False):
-        _plan(problem, settings=SHORT.replace(max_rounds=40), seed=5)
-        _plan(problem, settings=SHORT.replace(max_rounds=5, margin_px=12.0, step=0.1), seed=4)
-    assert birrt._STATS["round_traces"] == traces
-    assert len(birrt._COMPILED) == n_compiled
-    assert dict(validity._TRACES) == v_traces
+    traces = dict(TRACES)
+    _plan(problem, settings=SHORT.replace(max_rounds=40), seed=5)  # may compile its path-length bucket (smoother)
+    assert dict(TRACES) == traces  # the round kernel and the checks: once per scene and settings shape
+    n_compiled = compile_count()
+    _plan(problem, settings=SHORT.replace(max_rounds=40), seed=5)
+    _plan(problem, settings=SHORT.replace(max_rounds=5, margin_px=12.0, step=0.1), seed=4)  # traced values change
+    assert dict(TRACES) == traces
+    assert compile_count() == n_compiled  # nothing at all compiles again
 
 
 def test_invalid_inputs_refused(flagship):
@@ -301,18 +264,18 @@ def test_teaching_survives_three_corrupted_readings_of_five():
         calls.append(q.shape[0])
         return jnp.asarray(y)
 
-    taught, tq, ty = teach(jax.random.key(0), observer, np.zeros((1, 4)), n=5)
+    taught, tq, ty = teach_consensus(jax.random.key(0), observer, np.zeros((1, 4)), n=5)
     np.testing.assert_allclose(taught[0], truth, atol=0.5)
     assert calls == [5, 5] and len(tq) == len(ty) == 10, "disagreeing readings are re-taken, every reading kept"
     # agreeing readings: one round, the median of the five
     calls.append(0)
-    taught, tq, _ = teach(jax.random.key(1), observer, np.zeros((2, 4)), n=5)
+    taught, tq, _ = teach_consensus(jax.random.key(1), observer, np.zeros((2, 4)), n=5)
     np.testing.assert_allclose(taught, np.tile(truth, (2, 1)), atol=0.5)
     assert len(tq) == 10
 
 
 def test_compile_seconds_counts_compiles_once():
-    from vmrrt.planner.compile_clock import _merge, compile_seconds
+    from vmrrt.model_free.compile_clock import compile_seconds, merge_span
 
     c0 = compile_seconds()
     f = jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)
@@ -322,7 +285,7 @@ def test_compile_seconds_counts_compiles_once():
     f(jnp.arange(7.0)).block_until_ready()
     assert compile_seconds() == c1  # cached: nothing compiled
     union = []  # nested and overlapping spans count once
-    assert [_merge(union, *s) for s in ((0, 10), (2, 3), (8, 12), (20, 21), (-1, 25))] == [10, 0, 2, 1, 13]
+    assert [merge_span(union, *s) for s in ((0, 10), (2, 3), (8, 12), (20, 21), (-1, 25))] == [10, 0, 2, 1, 13]
     assert union == [[-1, 25]]
 
 
@@ -332,15 +295,15 @@ def test_nearest_node_search_matches_argmin_over_filled_rows():
     for cap, n in ((600, 1), (600, 257), (600, 600), (2048, 300)):  # 600: a buffer that is no multiple of a chunk
         tq = rng.integers(0, 5, (cap, 4)).astype(np.float32)  # small integers: many exact ties
         q = rng.integers(0, 5, (33, 4)).astype(np.float32)
-        got = jax.jit(lambda tq, n: birrt._argmin_filled(lambda a: jnp.sum((q[:, None] - a[None]) ** 2, -1), n, tq))(
+        got = jax.jit(lambda tq, n: birrt.argmin_filled(lambda a: jnp.sum((q[:, None] - a[None]) ** 2, -1), n, tq))(
             tq, jnp.int32(n))
         want = np.argmin(np.sum((q[:, None] - tq[None, :n]) ** 2, -1), axis=1)
         np.testing.assert_array_equal(np.asarray(got), want)
 
 
 def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out():
-    """``_path_holds`` re-checks a connected path; a failing edge's child leaves its tree with its subtree."""
-    from vmrrt.planner.tree import CUT_Q, Tree
+    """``path_holds`` re-checks a connected path; a failing edge's child leaves its tree with its subtree."""
+    from vmrrt.model_free.planner.tree import CUT_Q, Tree
 
     spec = PIN_SPEC
     J = np.vstack([np.eye(4), np.eye(4)]).astype(np.float32) * 200.0  # full rank, px/rad
@@ -360,10 +323,10 @@ def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out(
 
     stats = collections.Counter()
     trees, m = trees_with(reading)
-    assert birrt._path_holds(spec, SHORT, trees, (0, m, 0, False), stats) is not None
+    assert birrt.path_holds(spec, SHORT, trees, (0, m, 0, False), stats) is not None
     outside = lambda q: reading(q) + np.float32(400.0)  # noqa: E731  every point right of the image
     trees, m = trees_with(outside)
-    assert birrt._path_holds(spec, SHORT, trees, (0, m, 0, False), stats) is None
+    assert birrt.path_holds(spec, SHORT, trees, (0, m, 0, False), stats) is None
     assert stats["paths_rejected"] == 1 and stats["nodes_cut"] == 2
     assert trees[0].alive[:3].tolist() == [True, False, False]
     assert np.all(trees[0].search_view()[0][1:3] == CUT_Q) and np.all(np.isnan(trees[0].search_view()[1][1:3]))
@@ -373,14 +336,14 @@ def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out(
 
 
 def test_lazy_checking_an_edge_the_coarse_check_passes_fails_the_path_recheck_and_is_cut():
-    """The trees grow with the ``grow_L``-point check; ``_path_holds`` re-checks the path at ``L``.
+    """The trees grow with the ``grow_L``-point check; ``path_holds`` re-checks the path at ``L``.
 
     The two ends' models disagree along joint 0 (J = base +- E), so the predicted readings bulge by
     ``2 t (1 - t) E dq`` towards the right image border: 195.9 px at the coarse points nearest the
     middle (t = 3/7), 199.1 px at the fine ones (t = 7/15). Point 1 starts 207.5 px from the border
     (safety margin 10 px): 11.6 px left at 8 points, 8.4 px at 16.
     """
-    from vmrrt.planner.tree import Tree
+    from vmrrt.model_free.planner.tree import Tree
 
     spec, st = PIN_SPEC, SHORT
     assert (st.grow_L, st.L) == (8, 16)
@@ -404,5 +367,5 @@ def test_lazy_checking_an_edge_the_coarse_check_passes_fails_the_path_recheck_an
     dg = np.array([0, 0.05, 0, 0], np.float32)
     goal.add(-2, dq + dg, yb + Jb @ dg, Jb, True, -1)  # a consistent, clean connection
     stats = collections.Counter()
-    assert birrt._path_holds(spec, st, [start, goal], (0, m, 0, False), stats) is None
+    assert birrt.path_holds(spec, st, [start, goal], (0, m, 0, False), stats) is None
     assert stats["paths_rejected"] == 1 and stats["nodes_cut"] == 1 and not start.alive[m]

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 import vmrrt
-from vmrrt.planner import PlannerSettings
+from vmrrt.model_free.planner import PlannerSettings
+from vmrrt.world.grade import path_violations
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")
@@ -44,23 +45,7 @@ def grader(scene):
 
 def violations(world, plan) -> list[str]:
     """Ground-truth violations of a plan's path (empty: clean)."""
-    spec = world.spec
-    lo, hi = spec.limits
-    w, h = spec.image_size
-    t = np.linspace(0.0, 1.0, POINTS_PER_EDGE)
-    q = np.concatenate([a + t[:, None] * (b - a) for a, b in zip(plan.q[:-1], plan.q[1:])]).astype(np.float32)
-    out = []
-    s = np.asarray(world.features(q))[:, : spec.ns].reshape(len(q), -1, 2)
-    if not np.all(np.isfinite(s)) or np.any((s < 0) | (s[..., 0] > w)[..., None] | (s[..., 1] > h)[..., None]):
-        out.append("FOV")
-    _, by_obstacle = world.occlusion(q)
-    if np.any(np.asarray(by_obstacle)[:, : spec.ntarget]):
-        out.append("OCCLUSION")
-    if np.any(q < lo) or np.any(q > hi):
-        out.append("JOINT_LIMIT")
-    if np.any(world.contacts(q)):
-        out.append("CONTACT")
-    return out
+    return path_violations(world, plan.q, POINTS_PER_EDGE)
 
 
 def _run(scene, grader, outliers, estimator="tukey"):
@@ -90,3 +75,5 @@ def test_flagship_30_percent_robust_versus_least_squares(scene, grader):
           f"ls {ls_solved}/30 solved, {len(ls_bad)} fail the re-check ({len(ls_bad) / max(ls_solved, 1):.0%})")
     assert not bad, f"robust paths that fail the ground-truth re-check: {bad}"
     assert solved >= 27, f"{solved}/30 solved at 30% outliers"
+    # the robust claim: least squares solves as often but its paths fail the re-check where Tukey's do not
+    assert len(ls_bad) > len(bad), f"least squares failed {len(ls_bad)} re-checks, Tukey {len(bad)}"

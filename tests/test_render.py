@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from vmrrt.scenegen import _C
+from vmrrt.world.truth import Truth
 
 MARKER_GROUP, RADIUS = 5, 0.003
 CENTROID_TOL_PX = 1.0   # sphere silhouettes are ~3-6 px wide; perspective shifts their centroid < 0.1 px
@@ -40,7 +40,7 @@ def test_projection_matches_rendered_marker_centroids(flagship, which):
         renderer.enable_segmentation_rendering()
         renderer.update_scene(data, camera="eye", scene_option=option)
         seg = renderer.render()[..., 0]
-    uv = _C(flagship).features(q)
+    uv = Truth(flagship).features(q)
     checked = 0
     for g, p in zip(geoms, uv):
         rows, cols = np.nonzero(seg == g)

@@ -6,7 +6,7 @@ import shutil
 import pytest
 
 from conftest import FLAGSHIP, SCENES
-from vmrrt.scene import SceneError, load_scene
+from vmrrt.world.scene import SceneError, load_scene
 
 
 def _variant(tmp_path, edit, arm_edit=None):
@@ -45,6 +45,21 @@ def test_no_camera(tmp_path):
 def test_missing_target_sites(tmp_path):
     path = _variant(tmp_path, lambda s: re.sub(r'<site name="target_[123]"[^>]*/>', "", s))
     with pytest.raises(SceneError, match="target_0.*target_2.*found 1 target sites"):
+        load_scene(path)
+
+
+@pytest.mark.parametrize("old, new", [('name="target_3"', 'name="target_x"'), ('name="obstacle_5"', 'name="obstacle_five"'),
+                                      ('name="target_1"', 'name="target_01"')])
+def test_site_with_a_mistyped_suffix_is_named(tmp_path, old, new):
+    path = _variant(tmp_path, lambda s: s.replace(old, new))
+    with pytest.raises(SceneError, match=f"site '{new[6:-1]}' must be named"):
+        load_scene(path)
+
+
+@pytest.mark.parametrize("site", ["target_2", "obstacle_3"])
+def test_site_numbering_with_a_gap_is_named(tmp_path, site):
+    path = _variant(tmp_path, lambda s: re.sub(rf'<site name="{site}"[^>]*/>', "", s))
+    with pytest.raises(SceneError, match=f"leave out \\['{site}'\\]"):
         load_scene(path)
 
 

@@ -4,8 +4,9 @@ import jax
 import numpy as np
 import pytest
 
-from vmrrt import scenegen
-from vmrrt.scenegen import MIN_OCCLUDED_FRACTION, MIN_PATH_MARGIN_PX, _C, check_flagship, direct_servo
+from vmrrt.world import scenegen
+from vmrrt.world.scenegen import MIN_OCCLUDED_FRACTION, MIN_PATH_MARGIN_PX, check_flagship, direct_servo
+from vmrrt.world.truth import Truth
 
 N_VARIANTS = 20
 
@@ -16,7 +17,7 @@ def test_flagship_property(flagship, world):
     assert report.occluded_fraction >= MIN_OCCLUDED_FRACTION, report
     assert report.clear_path_margin_px >= MIN_PATH_MARGIN_PX, report
     # The MJX world agrees with the C check on the direct servo's occlusion.
-    c = _C(flagship)
+    c = Truth(flagship)
     path = direct_servo(c, flagship.start_q, c.features(flagship.goal_q)[:4].ravel())
     _, by_obstacle = world.occlusion(path.astype(np.float32))
     mjx_fraction = np.asarray(by_obstacle)[:, :4].any(axis=1).mean()
@@ -27,7 +28,7 @@ def test_flagship_property(flagship, world):
 
 
 def test_free_scene_direct_servo_is_clear(free_scene):
-    c = _C(free_scene)
+    c = Truth(free_scene)
     path = direct_servo(c, free_scene.start_q, c.features(free_scene.goal_q)[:4].ravel())
     assert all(c.margins(q)[1] > 0 for q in path)
 

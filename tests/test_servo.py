@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 
 from vmrrt import load_scene, World
-from vmrrt import servo
-from vmrrt.grade import Outcome, grade
-from vmrrt.run import direct_inputs, rollout_keys, run, world_for
+from vmrrt.model_free import servo
+from vmrrt.model_free.compile_clock import TRACES
+from vmrrt.world.grade import Outcome, grade
+from vmrrt.app.run import direct_inputs, rollout_keys, run
+from vmrrt.app.worlds import world_for
 
 import reference_servo
 
@@ -166,22 +168,22 @@ def test_vmap_equals_single_rollouts(free, free_direct, short_fn):
 
 
 def test_no_recompilation_across_calls_of_one_shape(free_direct):
-    before = servo._TRACES["rollout"]
+    before = TRACES["rollout"]
     for seed in (100, 200):
         run(_path("wam_free"), seed=seed, rollouts=len(SEEDS), noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True,
             horizon=T_LONG)
-    assert servo._TRACES["rollout"] == before
+    assert TRACES["rollout"] == before
 
 
 def test_run_on_a_scene_loaded_again_does_not_recompile(free_direct):
     """Compiled rollouts, baseline inputs and grading are keyed on the scene's content, not the Scene object."""
-    before = collections.Counter(servo._TRACES)
+    before = collections.Counter(TRACES)
     scene = load_scene(_path("wam_free"))  # a second Scene object of the same file
     assert world_for(scene, NOISE, OUTLIERS) is world_for(_path("wam_free"), NOISE, OUTLIERS)
     res = run(scene, seed=7, rollouts=len(SEEDS), noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True, horizon=T_LONG)
     assert res.executed == len(SEEDS)
     assert before["rollout"] >= 1 and before["direct"] >= 1 and before["truth"] >= 1
-    assert servo._TRACES == before, servo._TRACES - before
+    assert TRACES == before, TRACES - before
 
 
 def test_bad_input_raises():
@@ -191,3 +193,16 @@ def test_bad_input_raises():
         servo.pad_plan(np.full((2, 8), np.nan), np.zeros((2, 8, 4)))
     with pytest.raises(ValueError, match="K >= 1"):
         servo.pad_plan(np.zeros((2, 8)), np.zeros((3, 8, 4)))
+
+
+def test_path_violations_names_what_a_path_breaks(flagship_path=None):
+    """The dense re-check: a straight joint path across the box is occluded; the keyframes alone are clean."""
+    from vmrrt.world.grade import path_violations
+    scene = load_scene(_path("wam_occlusion"))
+    world = World(scene)
+    assert path_violations(world, np.stack([scene.start_q])) == []
+    assert "OCCLUSION" in path_violations(world, np.stack([scene.start_q, scene.goal_q]), 40)
+    lo, _ = scene.spec.limits
+    below = np.array(scene.start_q, np.float32)
+    below[0] = lo[0] - 0.1
+    assert "JOINT_LIMIT" in path_violations(world, np.stack([scene.start_q, below]))

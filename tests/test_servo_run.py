@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import vmrrt
-from vmrrt.grade import Outcome
-from vmrrt.run import EXECUTION_FIELDS, PLAN_FIELDS, run
-from vmrrt.scenegen import check_flagship
+from vmrrt.world.grade import Outcome
+from vmrrt.app.run import EXECUTION_FIELDS, PLAN_FIELDS, run
+from vmrrt.world.scenegen import check_flagship
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 import reference_validity as ref
 
-from vmrrt import validity
+from vmrrt.model_free import validity
+from vmrrt.model_free.compile_clock import TRACES
 from vmrrt.types import Reason, Spec
-from vmrrt.validity import UNBOUNDED, UNDECIDED_PX, check_edges, check_points, edge_points
+from vmrrt.model_free.validity import UNBOUNDED, UNDECIDED_PX, check_edges, check_points, edge_points
 
 SPEC = Spec(q_low=(-2.6, -2.0, -2.8, -0.9), q_high=(2.6, 2.0, 2.8, 3.1), image_size=(640, 480), ntarget=4, nobstacle=8)
 _PX_TOL = 1e-3  # float32 pixel coordinates < 1e3 (the issue's bar for the signed distance)
@@ -247,14 +248,14 @@ def test_no_recompilation_for_the_same_batch_bucket():
     q_a, y_a, J_a, q_b, y_b, J_b = _edges(rng, 32)
     check_points(SPEC, q_a, y_a, J=J_a)
     check_edges(SPEC, q_a, y_a, J_a, q_b, L=8)
-    before = dict(validity._TRACES)
+    before = dict(TRACES)
     for k in range(3):  # new values, new margins, numpy and jax inputs: same bucket, no new trace
         q_a, y_a, J_a, q_b, y_b, J_b = _edges(rng, 32)
         check_points(SPEC, q_a, jnp.asarray(y_a, jnp.float32), J=J_a, margin_px=2.0 + k, min_singular=0.5 * k)
         check_edges(SPEC, q_a, y_a, J_a, q_b, L=8, margin_rad=0.01 * k)
-    assert dict(validity._TRACES) == before
+    assert dict(TRACES) == before
     check_points(SPEC, q_a[:16], y_a[:16])  # a new bucket traces once
-    assert validity._TRACES["check_points"] == before["check_points"] + 1
+    assert TRACES["check_points"] == before["check_points"] + 1
 
 
 def test_chunked_batches_equal_one_vmap(monkeypatch):
@@ -265,7 +266,7 @@ def test_chunked_batches_equal_one_vmap(monkeypatch):
     q, y = _random_points(rng, 37)  # 5 chunks, the last one padded; a batch size no other test uses
     J = rng.normal(0, 50, size=(37, SPEC.ny, SPEC.nq))
     got = check_points(SPEC, q, y, J=J)
-    th = validity._thresholds(5.0, 0.05, 1.0, 3)
+    th = validity.thresholds(5.0, 0.05, 1.0, 3)
     one = jax.jit(jax.vmap(lambda q, y, J: validity.check_point(SPEC, q, y, J, th)))
     want = one(*(jnp.asarray(x, jnp.float32) for x in (q, y, J)))
     for field in ("valid", "reasons", "joint_margin", "fov_margin", "occlusion_margin", "singular_margin", "n_obstacle"):
@@ -306,7 +307,7 @@ def _polygon_hidden_by_obstacle(scene, q, n=GRID):
     the same rule as the world's rays: hidden iff 0 <= t < 1 - OCCLUSION_EPS.
     """
     import mujoco
-    from vmrrt.world import OCCLUSION_EPS
+    from vmrrt.world.camera import OCCLUSION_EPS
 
     m, d = scene.model, mujoco.MjData(scene.model)
     boxes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == scene.obstacle_body]
@@ -333,7 +334,7 @@ def _target_hidden_by_obstacle(scene, q):
     """Per configuration and target point: hidden by the obstacle? The world's rule, cast by C
     ``mj_ray`` (hidden iff 0 <= dist < 1 - OCCLUSION_EPS, hit geom on the obstacle body). (B, nt)."""
     import mujoco
-    from vmrrt.world import OCCLUSION_EPS, RAY_GROUPS
+    from vmrrt.world.camera import OCCLUSION_EPS, RAY_GROUPS
 
     m, d = scene.model, mujoco.MjData(scene.model)
     groups, gid = np.array(RAY_GROUPS, np.uint8), np.zeros(1, np.int32)
@@ -378,7 +379,7 @@ def _sample_in_view(scene, world, rng, n, batch):
 
 
 def _grade(scene, seed, n=N_PER_SCENE, batch=1024, margin_px=5.0):
-    from vmrrt.world import World
+    from vmrrt.world.camera import World
 
     world, spec = World(scene), scene.spec
     rng = np.random.default_rng(seed)
@@ -402,8 +403,8 @@ def _grade(scene, seed, n=N_PER_SCENE, batch=1024, margin_px=5.0):
 @pytest.fixture(scope="module")
 def graded(tmp_path_factory):
     pytest.importorskip("mujoco")
-    from vmrrt import scenegen
-    from vmrrt.scene import load_scene
+    from vmrrt.world import scenegen
+    from vmrrt.world.scene import load_scene
 
     directory = str(tmp_path_factory.mktemp("variants"))
     scenes = [load_scene(FLAGSHIP)] + [scenegen.generate(seed, directory)[0] for seed in range(N_VARIANTS)]

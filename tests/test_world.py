@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from conftest import BLOCKED, FLAGSHIP, FREE, around
-from vmrrt.scene import load_scene
-from vmrrt.scenegen import _C
-from vmrrt.world import OCCLUSION_EPS, RAY_GROUPS, World
+from vmrrt.world.scene import load_scene
+from vmrrt.world.truth import Truth
+from vmrrt.model_free.compile_clock import compile_count
+from vmrrt.world.camera import OCCLUSION_EPS, RAY_GROUPS, World
 
 FEATURE_TOL_PX = 1e-3   # float32 MJX vs float64 C, for points in the image (round-off ~1e-4 px there;
                         # a point 1 mm in front of the lens lands 1e5 px away, where float32 gives ~10 px)
@@ -34,7 +35,7 @@ def test_features_match_c_mujoco_and_camprojection(path):
     scene = load_scene(path)
     q = around(scene, 256, spread=0.12, seed=1)
     mjx_uv = np.asarray(World(scene).features(q)).reshape(len(q), -1, 2)
-    c = _C(scene)
+    c = Truth(scene)
     model = _with_sensors(scene)
     data = mujoco.MjData(model)
     worst_c, worst_sensor, n_inside = 0.0, 0.0, 0
@@ -57,7 +58,7 @@ def test_features_match_c_mujoco_and_camprojection(path):
 
 def test_true_jacobian_matches_central_differences(flagship):
     q = around(flagship, 8, seed=2).astype(np.float64)
-    c = _C(flagship)
+    c = Truth(flagship)
     with jax.enable_x64(True):
         J = np.asarray(World(flagship).jacobian(jnp.asarray(q)))
         assert J.dtype == np.float64
@@ -68,27 +69,15 @@ def test_true_jacobian_matches_central_differences(flagship):
         assert rel <= JACOBIAN_RTOL, rel
 
 
-def _c_hidden(scene, q):
-    """Per-point occlusion by C mj_ray: (hidden (npts,), hit body (npts,))."""
-    c = _C(scene)
-    pts, pos, _ = c._kin(q)
-    hidden, body, gid = np.zeros(len(pts), bool), np.full(len(pts), -1), np.zeros(1, np.int32)
-    for i, p in enumerate(pts):
-        dist = mujoco.mj_ray(scene.model, c.d, pos, p - pos, np.array(RAY_GROUPS, np.uint8), 1, -1, gid)
-        hidden[i] = 0 <= dist < 1 - OCCLUSION_EPS
-        body[i] = scene.model.geom_bodyid[gid[0]] if hidden[i] else -1
-    return hidden, body
-
-
 def test_occlusion_matches_mj_ray(flagship, world):
-    from vmrrt.scenegen import direct_servo
-    c = _C(flagship)
+    from vmrrt.world.scenegen import direct_servo
+    c = Truth(flagship)
     path = direct_servo(c, flagship.start_q, c.features(flagship.goal_q)[:4].ravel())
     q = np.concatenate([around(flagship, 160, seed=3), path[:: max(1, len(path) // 40)].astype(np.float32)])
     hidden, by_obstacle = (np.asarray(a) for a in world.occlusion(q))
     nt = flagship.spec.ntarget
     for qi, h, b in zip(q.astype(np.float64), hidden, by_obstacle):
-        ref, body = _c_hidden(flagship, qi)
+        ref, body = c.hidden(qi)
         assert np.array_equal(h, ref), (qi, h, ref)
         assert np.array_equal(b, ref & (body == flagship.obstacle_body))
     assert len(q) >= 200
@@ -115,11 +104,11 @@ def test_jit_and_batch_sizes_compile_once(world, flagship):
     a = world.features(q)
     b = jnp.stack([world.features(q[i : i + 1])[0] for i in range(5)])
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-3)  # float32, other fusion order
-    n = world._cam._features._cache_size()
+    n = compile_count()
     world.features(q + 0.01)
     world.features(around(flagship, 6, seed=5))      # 5 and 6 rows share the bucket of 6
-    assert World(flagship, noise_px=2.0, outlier_ratio=0.5)._cam is world._cam  # compiled once per scene
-    assert world._cam._features._cache_size() == n
+    assert World(flagship, noise_px=2.0, outlier_ratio=0.5).camera is world.camera  # compiled once per scene
+    assert compile_count() == n
 
 
 def _full_range(scene, n, seed):
@@ -129,10 +118,10 @@ def _full_range(scene, n, seed):
 
 @pytest.mark.parametrize("path", [FLAGSHIP, FREE])
 def test_reduced_kinematics_and_rays_match_mjx(path):
-    """vmrrt._mjx.Chain and Rays (what the world computes) against mjx.kinematics + camlight + mjx.ray."""
-    from vmrrt._mjx import Chain, Rays, mjx, quat_mat, ray_geoms
+    """vmrrt.world.kinematics.Chain and Rays (what the world computes) against mjx.kinematics + camlight + mjx.ray."""
+    from vmrrt.world.kinematics import Chain, Rays, mjx, quat_mat, ray_geoms
     scene = load_scene(path)
-    cam, m = World(scene)._cam, scene.model
+    cam, m = World(scene).camera, scene.model
     mm = mjx.put_model(m, impl="jax")
     d0 = mjx.make_data(mm)
     geoms = ray_geoms(m, RAY_GROUPS)
@@ -146,8 +135,8 @@ def test_reduced_kinematics_and_rays_match_mjx(path):
         return pos, d.cam_xmat[scene.camera_id], pts, d.geom_xpos[geoms], d.geom_xmat[geoms], dist, gid
 
     def mine(q):
-        poses, world, _, pos = cam._camera_points(q)
-        _, rot = Chain.frame(poses, *cam._cam_frame)
+        poses, world, _, pos = cam.camera_points(q)
+        _, rot = Chain.frame(poses, *cam.cam_frame)
         frames = [Chain.frame(poses, m.geom_bodyid[g], m.geom_pos[g], quat_mat(m.geom_quat[g])) for g in geoms]
         dist, gid = rays(pos, world, frames)
         gpos = jnp.stack([jnp.stack([jnp.asarray(c, q.dtype) for c in f[0]]) for f in frames])
@@ -172,12 +161,12 @@ def test_observed_visibility_matches_mj_ray(flagship, world):
     """observe's visible (rays against the reduced geom set) == in front, in the image, not hidden by C mj_ray."""
     q = np.concatenate([_full_range(flagship, 4000, 10), around(flagship, 100, seed=11)])  # the arm hides points in view rarely
     visible = np.asarray(world.observe(jax.random.key(0), q).visible)
-    c = _C(flagship)
+    c = Truth(flagship)
     w, h = flagship.spec.image_size
     arm = 0
     for qi, v in zip(q.astype(np.float64), visible):
         uv = c.features(qi)
-        hidden, body = _c_hidden(flagship, qi)
+        hidden, body = c.hidden(qi)
         inside = np.isfinite(uv[:, 0]) & np.all((uv >= 0) & (uv <= [w, h]), axis=1)
         assert np.array_equal(v, inside & ~hidden), (qi, v, inside & ~hidden)
         arm += np.sum(inside & hidden & (body != flagship.obstacle_body))

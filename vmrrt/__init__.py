@@ -1,8 +1,9 @@
 """vmrrt: robust sampling-based planning in the visual-motor space and uncalibrated visual servoing.
 
-The public API, in one screen. The planning side (memory, estimators, validity, planner, servo)
-sees only an observer ``(key, q) -> y`` and the model-free ``Spec``; the world side (``World``,
-``load_scene``, ``scenegen``) simulates the camera and grades results.
+The public API, in one screen. Two sides: ``vmrrt.model_free`` (memory, estimators, validity,
+planner, servo) sees only an observer ``(key, q) -> y`` and the model-free ``Spec``; ``vmrrt.world``
+(``World``, ``load_scene``, ``scenegen``, grading) simulates the camera and grades results.
+``vmrrt.app`` joins them (``plan`` on a scene, ``run``, the CLI, the demo).
 """
 
 import ctypes.util as _ctypes_util
@@ -12,21 +13,22 @@ import os as _os
 # offscreen rendering where an EGL library exists; elsewhere leave rendering off.
 _os.environ.setdefault("MUJOCO_GL", "egl" if _ctypes_util.find_library("EGL") else "disabled")
 
-from vmrrt.types import Observation, Reason, Spec
-from vmrrt.scene import Scene, SceneError, load_scene
-from vmrrt.world import World
-from vmrrt.memory import Memory
-from vmrrt.estimate import Estimate, estimate_jacobians
-from vmrrt.jacobian import broyden
-from vmrrt.explore import explore
-from vmrrt.validity import check_edges, check_points
-from vmrrt.planner import Plan, PlannerSettings, plan, plan_with
-from vmrrt.servo import ServoSettings, Stop
-from vmrrt.grade import Outcome
-from vmrrt.run import RunResult, run  # binds vmrrt.run to the function; the module stays importable by name
+from vmrrt.types import Observation, Observer, Reason, Spec
+from vmrrt.world.scene import Scene, SceneError, load_scene
+from vmrrt.world.camera import World
+from vmrrt.model_free.memory import Memory
+from vmrrt.model_free.estimate import Estimate, estimate_jacobians
+from vmrrt.model_free.jacobian import broyden
+from vmrrt.model_free.explore import explore
+from vmrrt.model_free.validity import check_edges, check_points
+from vmrrt.model_free.planner import Plan, PlannerSettings, plan_with
+from vmrrt.model_free.servo import ServoSettings, Stop
+from vmrrt.world.grade import Outcome
+from vmrrt.app.simulate import plan
+from vmrrt.app.run import RunResult, run
 
 __all__ = [
-    "Observation", "Reason", "Spec",
+    "Observation", "Observer", "Reason", "Spec",
     "Scene", "SceneError", "load_scene", "World",
     "Memory", "Estimate", "estimate_jacobians", "broyden", "explore",
     "check_points", "check_edges",

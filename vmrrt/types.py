@@ -20,9 +20,15 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
+from typing import Callable
 
 import jax
 import numpy as np
+
+
+Observer = Callable[[jax.Array, jax.Array], jax.Array]
+"""The planning side's camera: ``(key, q (B, nq)) -> y (B, ny)``, delivered readings only (NaN where
+a point is not delivered). The simulated world's ``World.observer()`` is one; a real camera is another."""
 
 
 def _static(default=dataclasses.MISSING):
@@ -111,7 +117,8 @@ class Reason(enum.IntFlag):
                  or fewer than 3 obstacle points are delivered (occlusion cannot be decided).
     MISSING:     a target reading is not delivered (NaN).
     SINGULAR:    the local Jacobian's smallest singular value is below its threshold.
-    OUTLIER:     the sample's own measurement was rejected by the robust fit (set by the planner).
+    OUTLIER:     the sample's own measurement was rejected by the robust fit (the planner's rejection
+                 statistics; the point checks never set it).
     """
 
     JOINT_LIMIT = 1
@@ -133,4 +140,4 @@ def _describe(cls, bits: int) -> str:
     return "|".join(names) if names else "FREE"
 
 
-__all__ = ["Spec", "Observation", "Reason"]
+__all__ = ["Spec", "Observation", "Observer", "Reason"]

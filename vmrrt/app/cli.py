@@ -1,0 +1,136 @@
+"""The ``vmrrt`` command: ``demo``, ``scene``, ``plan`` and ``run``.
+
+Bad arguments and bad scenes end with a one-line error and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _probability(text: str) -> float:
+    p = float(text)
+    if not 0.0 <= p <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return p
+
+
+def _nonnegative(text: str) -> float:
+    v = float(text)
+    if not v >= 0.0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return v
+
+
+def _common(p):
+    p.add_argument("scene", help="MJCF scene file, e.g. scenes/wam_occlusion.xml")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--outliers", type=_probability, default=0.0, help="fraction of corrupted measurements")
+    p.add_argument("--noise", type=_nonnegative, default=0.0, help="pixel noise standard deviation")
+    p.add_argument("--json", metavar="PATH", help="write one JSON object here")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage dump): ``vmrrt: error: ...``, exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"vmrrt: error: {message} (see 'vmrrt --help')\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="vmrrt", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    d = sub.add_parser("demo", help="the flagship scene end to end, figures to results/demo/")
+    d.add_argument("--out", default="results/demo")
+    d.add_argument("--seed", type=int, default=0)
+    s = sub.add_parser("scene", help="check a scene file and print its model-free spec")
+    s.add_argument("scene")
+    p = sub.add_parser("plan", help="plan a path in the visual-motor space")
+    _common(p)
+    p.add_argument("--estimator", choices=("huber", "tukey", "ls"), default="tukey")
+    p.add_argument("--margin", type=_nonnegative, default=None, help="safety margin in pixels")
+    p.add_argument("--out", metavar="PLAN.npz", help="save the plan")
+    r = sub.add_parser("run", help="plan (or load, or skip) and execute with uncalibrated visual servoing")
+    _common(r)
+    r.add_argument("--rollouts", type=_positive_int, default=1)
+    r.add_argument("--direct", action="store_true", help="servo straight to the goal image, no plan")
+    r.add_argument("--plan", metavar="PLAN.npz", help="execute a saved plan")
+    return parser
+
+
+def _emit(obj: dict, path: str | None) -> None:
+    if path:
+        with open(path, "w") as fh:
+            json.dump(obj, fh, indent=2)
+
+
+def _cmd_scene(args) -> None:
+    from vmrrt.world.scene import load_scene
+
+    scene = load_scene(args.scene)
+    print(f"{scene.name}: {scene.spec}")
+
+
+def _cmd_demo(args) -> None:
+    from vmrrt.app import demo
+
+    demo.main(args.out, seed=args.seed)
+    print(f"figures, plan.npz and summary.json in {args.out}/")
+
+
+def _cmd_plan(args) -> None:
+    import vmrrt
+
+    kw = {} if args.margin is None else {"margin_px": args.margin}
+    plan = vmrrt.plan(args.scene, seed=args.seed, outlier_ratio=args.outliers, noise_px=args.noise,
+                      estimator=args.estimator, **kw)
+    d = plan.as_dict()
+    status = "solved" if d["solved"] else f"not solved ({d['failure_reason']})"
+    print(f"{status} in {d['plan_time_s']:.2f} s: {d['waypoints']} waypoints, {d['measurements']} measurements, "
+          f"{d['outliers_detected']} outliers detected, {d['exploratory_motions']} exploratory motions")
+    if args.out:
+        plan.save(args.out)
+    _emit(d, args.json)
+
+
+def _cmd_run(args) -> None:
+    import vmrrt
+
+    if args.direct and args.plan:
+        raise ValueError("--direct servos without a plan: do not give --plan with it")
+    plan = vmrrt.Plan.load(args.plan) if args.plan else None
+    result = vmrrt.run(args.scene, seed=args.seed, outlier_ratio=args.outliers, noise_px=args.noise,
+                       rollouts=args.rollouts, direct=args.direct, plan=plan)
+    d = result.as_dict()
+    if not d["executed"]:
+        print(f"nothing executed: the plan is not solved ({d['failure_reason']})")
+    else:
+        error = "n/a" if d["final_error_px"] is None else f"{d['final_error_px']:.2f} px"
+        print(f"{'direct' if args.direct else 'planned'} UVS: success {d['success_rate']:.0%} of {d['executed']}, "
+              f"median final error {error}, failures {d['failure_reasons'] or 'none'}")
+    _emit(d, args.json)
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from vmrrt.world.scene import SceneError
+
+    try:
+        {"demo": _cmd_demo, "scene": _cmd_scene, "plan": _cmd_plan, "run": _cmd_run}[args.command](args)
+    except (SceneError, ValueError, FileNotFoundError, OSError) as e:
+        print(f"vmrrt: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

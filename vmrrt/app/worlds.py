@@ -1,0 +1,63 @@
+"""The one cache of simulated worlds: scenes by path, worlds by (scene content, noise, outlier ratio).
+
+``vmrrt.plan`` and ``vmrrt.run`` both take their ``World`` from ``world_for``, so a scene loaded
+twice, or planned and then executed, measures through one world and its compiled camera.
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import os
+
+from vmrrt.world.camera import World, scene_key
+from vmrrt.world.scene import Scene, load_scene
+
+
+class LRU:
+    """A small least-recently-used cache of compiled functions and worlds, keyed on the scene's content."""
+
+    def __init__(self, maxsize: int):
+        self.maxsize, self.items = maxsize, collections.OrderedDict()
+
+    def get(self, key, make):
+        if key in self.items:
+            self.items.move_to_end(key)
+            return self.items[key]
+        value = self.items[key] = make()
+        if len(self.items) > self.maxsize:
+            self.items.popitem(last=False)
+        return value
+
+
+_WORLDS = LRU(16)
+
+
+@functools.lru_cache(maxsize=16)
+def _scene(path: str, mtime_ns: int) -> Scene:
+    return load_scene(path)
+
+
+def resolve_scene(scene) -> Scene:
+    """A ``Scene`` from a ``Scene`` or an MJCF path (paths are loaded once per file version and cached)."""
+    if isinstance(scene, Scene):
+        return scene
+    if isinstance(scene, (str, os.PathLike)):
+        path = os.path.abspath(os.fspath(scene))
+        return _scene(path, os.stat(path).st_mtime_ns if os.path.exists(path) else -1)
+    raise ValueError(f"scene must be a Scene or a path to an MJCF file, got {type(scene).__name__}")
+
+
+def world_for(scene, noise_px: float = 0.0, outlier_ratio: float = 0.0) -> World:
+    """The cached ``World`` of a scene (``Scene`` or path), noise and outlier ratio.
+
+    Keyed on the scene's content (``vmrrt.world.camera.scene_key``), not on the ``Scene`` object: a
+    scene loaded again gets the same world and so the same compiled functions.
+    """
+    sc = resolve_scene(scene)
+    World(sc, noise_px, outlier_ratio)  # validates noise and outliers before anything is cached
+    key = (scene_key(sc), float(noise_px), float(outlier_ratio))
+    return _WORLDS.get(key, lambda: World(sc, float(noise_px), float(outlier_ratio)))
+
+
+__all__ = ["LRU", "resolve_scene", "world_for"]
