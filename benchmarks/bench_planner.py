@@ -1,8 +1,10 @@
 """Planner benchmark: plan time (median, p95, after compilation), success with a Wilson interval,
-samples per second through the batched round call, device versus host time, cold start.
+samples per second, cold start; single plans in device or host mode, or batches (plans per second).
 
   python benchmarks/bench_planner.py --seeds 200 --outliers 0 0.2 [--variants 0] [--workers W]
   python benchmarks/bench_planner.py --no-flagship --variants 4 --variant-seeds 50 --tag variants
+  python benchmarks/bench_planner.py --mode host --seeds 20          # host mode (rounds driven from Python)
+  python benchmarks/bench_planner.py --batch 16 --seeds 64 --outliers 0.2   # vmrrt.plan_batch, 16 slots
 
 Writes benchmarks/results/bench_planner[_TAG].json and prints a table (with several variants, one
 more row per level pools them). Each row of the JSON's
@@ -22,6 +24,7 @@ import math
 import multiprocessing
 import os
 import platform
+import subprocess
 import tempfile
 import time
 
@@ -29,7 +32,9 @@ import jax
 import numpy as np
 
 import vmrrt
-from vmrrt.model_free.planner import PlannerSettings
+from vmrrt.app.simulate import observer_of, plan_problem
+from vmrrt.app.worlds import world_for
+from vmrrt.model_free.planner import PlannerSettings, plan_batch_with, plan_with
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -57,6 +62,9 @@ def main(argv=None):
                     help="PlannerSettings overrides, e.g. --set batch=256 fit_slots=128 (recorded in the JSON)")
     ap.add_argument("--tag", default="")
     ap.add_argument("--workers", type=int, default=1, help="processes sharing the seeds (each pinned to cores/W cores)")
+    ap.add_argument("--mode", choices=("device", "host"), default="device", help="single plans: the whole plan in one "
+                    "compiled loop (device) or rounds driven from Python (host)")
+    ap.add_argument("--batch", type=int, default=0, help="plan the seeds with vmrrt.plan_batch in this many slots")
     args = ap.parse_args(argv)
     overrides = _overrides(args.set, args.max_rounds)
     st = PlannerSettings(**overrides)
@@ -74,7 +82,7 @@ def main(argv=None):
         scene = vmrrt.load_scene(path)
         n_seeds = args.seeds if scene.name == "wam_occlusion" or args.variant_seeds is None else args.variant_seeds
         for outliers in args.outliers:
-            job = (path, outliers, args.noise, overrides)
+            job = (path, outliers, args.noise, overrides, args.mode, args.batch)
             if args.workers > 1:
                 shares = [(job, list(range(w, n_seeds, args.workers)), w, args.workers) for w in range(args.workers)]
                 with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
@@ -88,8 +96,9 @@ def main(argv=None):
             trials += rows
             table.append(_row(scene.name, outliers, rows, cold_s, cold_compile_s))
             _print(table[-1])
-            _write(args.tag, dict(device=device, jax=jax.__version__, load_average=os.getloadavg(), settings=st.__dict__,
-                                  summary=table, trials=trials))  # after every level: a cut-off run keeps its rows
+            _write(args.tag, dict(device=device, jax=jax.__version__, commit=_commit(), load_average=os.getloadavg(),
+                                  mode=args.mode, batch=args.batch, settings=st.__dict__, summary=table,
+                                  trials=trials))  # after every level: a cut-off run keeps its rows
     if args.variants > 1:  # the variants pooled per level
         for outliers in args.outliers:
             rows = [r for r in trials if r["scene"].startswith("variant_") and r["outliers"] == outliers]
@@ -97,8 +106,15 @@ def main(argv=None):
             table.append(_row(f"{args.variants} variants", outliers, rows, float(np.median([t["cold_start_s"] for t in levels])),
                               float(np.median([t["cold_compile_s"] for t in levels]))))
             _print(table[-1])
-        _write(args.tag, dict(device=device, jax=jax.__version__, load_average=os.getloadavg(), settings=st.__dict__,
-                              summary=table, trials=trials))
+        _write(args.tag, dict(device=device, jax=jax.__version__, commit=_commit(), load_average=os.getloadavg(),
+                              mode=args.mode, batch=args.batch, settings=st.__dict__, summary=table, trials=trials))
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return ""
 
 
 def _overrides(pairs: list[str], max_rounds: int | None) -> dict:
@@ -125,8 +141,10 @@ def _row(name: str, outliers: float, rows: list[dict], cold_s: float, cold_compi
     times = np.array([r["plan_time_s"] for r in ok]) if ok else np.array([np.nan])
     dev = sum(r["device_time_s"] for r in rows)
     tot = sum(r["plan_time_s"] for r in rows)
+    batch_s = sum({r.get("batch", 0): r.get("batch_time_s", 0.0) for r in rows}.values())
     return dict(scene=name, outliers=outliers, n=len(rows), solved=len(ok), wilson95=wilson(len(ok), len(rows)),
                 median_s=float(np.median(times)), p95_s=float(np.percentile(times, 95)),
+                plans_per_s=len(rows) / batch_s if batch_s > 0 else len(rows) / max(tot, 1e-9),
                 samples_per_s=sum(r["samples"] for r in rows) / max(dev, 1e-9), device_fraction=dev / max(tot, 1e-9),
                 cold_start_s=cold_s, cold_compile_s=cold_compile_s)
 
@@ -134,28 +152,42 @@ def _row(name: str, outliers: float, rows: list[dict], cold_s: float, cold_compi
 def _print(r: dict):
     lo, hi = r["wilson95"]
     print(f"{r['scene']:>16} {r['outliers']:4.0%}  solved {r['solved']:3d}/{r['n']:<3d} [{lo:.2f},{hi:.2f}]  "
-          f"median {r['median_s']:.2f} s  p95 {r['p95_s']:.2f} s  {r['samples_per_s']:.0f} samples/s  "
+          f"median {r['median_s']:.3f} s  p95 {r['p95_s']:.3f} s  {r['plans_per_s']:.2f} plans/s  {r['samples_per_s']:.0f} samples/s  "
           f"device {r['device_fraction']:.0%}  cold {r['cold_start_s']:.1f} s (compile {r['cold_compile_s']:.1f} s)",
           flush=True)
 
 
 def _plans(job, seeds, on_row=None) -> tuple[float, float, list[dict]]:
-    """A cold plan (seed 10000: compilation), then one plan per seed: (cold_s, cold compile_s, rows).
+    """A cold plan (seed 10000: compilation), then the seeds' plans, one by one or in batches: (cold_s, cold
+    compile_s, rows).
 
-    ``on_row(rows)`` is called with the rows so far after every plan."""
-    path, outliers, noise, overrides = job
+    ``on_row(rows)`` is called with the rows so far after every plan (every batch)."""
+    path, outliers, noise, overrides, mode, batch = job
     st = PlannerSettings(**overrides)
     scene = vmrrt.load_scene(path)
+    observer = observer_of(world_for(scene, noise, outliers))
+
+    def one(seed):
+        pr = plan_problem(scene, observer, seed, st)
+        return plan_with(observer, scene.spec, pr.pop("start_y"), pr.pop("goal_s"), pr.pop("memory"), settings=st,
+                         mode=mode, **pr)
+
+    def many(seeds):
+        return plan_batch_with(observer, scene.spec, [plan_problem(scene, observer, s, st) for s in seeds], settings=st,
+                               max_slots=batch)
+
     t = time.perf_counter()
-    cold = vmrrt.plan(scene, seed=10_000, outlier_ratio=outliers, noise_px=noise, settings=st)
+    cold = many([10_000 + i for i in range(min(batch, len(seeds)))])[0] if batch else one(10_000)
     cold_s = time.perf_counter() - t
-    rows = []
-    for seed in seeds:
-        p = vmrrt.plan(scene, seed=seed, outlier_ratio=outliers, noise_px=noise, settings=st)
-        rows.append(dict(scene=scene.name, outliers=outliers, seed=seed, solved=p.solved, plan_time_s=p.plan_time_s,
-                         device_time_s=p.device_time_s, explore_time_s=p.explore_time_s, rounds=p.rounds,
-                         samples=p.samples, measurements=p.measurements, waypoints=p.waypoints,
-                         failure_reason=p.failure_reason))
+    rows, seeds = [], list(seeds)
+    groups = [seeds[i:i + 4 * batch] for i in range(0, len(seeds), 4 * batch)] if batch else [[s] for s in seeds]
+    for g, group in enumerate(groups):
+        plans = many(group) if batch else [one(group[0])]
+        for seed, p in zip(group, plans):
+            rows.append(dict(scene=scene.name, outliers=outliers, seed=seed, solved=p.solved, plan_time_s=p.plan_time_s,
+                             device_time_s=p.device_time_s, explore_time_s=p.explore_time_s, rounds=p.rounds,
+                             samples=p.samples, measurements=p.measurements, waypoints=p.waypoints, mode=p.mode,
+                             batch=g if batch else 0, batch_time_s=p.batch_time_s, failure_reason=p.failure_reason))
         if on_row is not None:
             on_row(rows)
     return cold_s, cold.compile_time_s, rows

@@ -48,7 +48,8 @@ def model_free_modules() -> list[pathlib.Path]:
 def test_the_model_free_folder_holds_the_planning_side():
     names = {p.relative_to(MODEL_FREE).as_posix() for p in model_free_modules()}
     for must in ("memory.py", "jacobian.py", "estimate.py", "validity.py", "servo.py", "teach.py",
-                 "planner/birrt.py", "planner/device_state.py"):
+                 "planner/birrt.py", "planner/state.py", "planner/rounds.py",
+                 "planner/loop.py", "planner/batch.py"):
         assert must in names, must
 
 

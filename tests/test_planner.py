@@ -5,7 +5,6 @@ The statistical tests over seeded problems (success rates, dense ground-truth re
 outlier levels, least squares) live in test_planner_stats.py.
 """
 
-import collections
 import os
 import warnings
 
@@ -15,9 +14,13 @@ import numpy as np
 import pytest
 
 import vmrrt
+from vmrrt.app.simulate import observer_of
 from vmrrt.model_free.compile_clock import TRACES, compile_count
 from vmrrt.model_free.memory import Memory
-from vmrrt.model_free.planner import Plan, PlannerSettings, birrt, define, plan_with
+from vmrrt.model_free.planner import Plan, PlannerSettings, define, loop, plan_with
+from vmrrt.model_free.planner.path import path_nodes
+from vmrrt.model_free.planner.proposals import argmin_filled
+from vmrrt.model_free.planner.state import CUT_Q, Stat, Status
 from vmrrt.model_free.teach import teach_consensus
 from vmrrt.model_free.planner.smooth import path_length, smooth
 from vmrrt.types import Spec
@@ -32,7 +35,7 @@ SHORT = PlannerSettings(max_rounds=12)  # a round budget: reproducible, cheap
 def flagship():
     scene = vmrrt.load_scene(FLAGSHIP)
     world = vmrrt.World(scene, noise_px=0.5, outlier_ratio=0.2)
-    problem = define(jax.random.key(1), world.observer(), scene.spec, scene.start_q, scene.goal_q, SHORT)
+    problem = define(jax.random.key(1), observer_of(world), scene.spec, scene.start_q, scene.goal_q, SHORT)
     return scene, world, problem
 
 
@@ -120,44 +123,54 @@ def test_invalid_inputs_refused(flagship):
 
 
 def _solved_path(problem, st):
-    """A solved raw path (the first of seeds 0-3) checked for order and checked edges; (result, seed)."""
+    """The final state of a solved plan (the first of seeds 0-3), its raw path checked for order over tree
+    edges and the connection; (state, seed)."""
     for seed in range(4):
-        r = birrt.solve(problem.observer, problem.spec, problem.start_y, problem.goal_s, problem.memory,
-                        start_q=problem.start_q, goal_q=problem.goal_q, settings=st, key=jax.random.key(seed))
-        if r["path_nodes"] is not None:
+        s0 = loop.initial_state(problem.spec, problem.start_y, problem.goal_s, problem.memory, start_q=problem.start_q,
+                                goal_q=problem.goal_q, settings=st, key=jax.random.key(seed))
+        s, _ = loop.run(problem.observer, problem.spec, s0, st, "device")
+        s = jax.device_get(s)
+        if int(s.status) == Status.SOLVED:
             break
-    assert r["path_nodes"] is not None, r["failure"]
-    trees = r["trees"]
-    rows = [int(trees[w].row[i]) for w, i in r["path_nodes"]]
+    assert int(s.status) == Status.SOLVED, Status(int(s.status)).describe(st)
+    tree, node, K, fits = jax.device_get(path_nodes(s, s.path_q.shape[0]))
+    assert fits and K == s.path_n
+    tree, node = tree[:K], node[:K]
+    rows = s.row[tree, node].tolist()
     assert rows[0] == -1 and rows[-1] == -2, "start first, goal last"
     assert len(set(rows)) == len(rows), "no data point twice"
-    for a, b in zip(rows[:-1], rows[1:]):
-        assert (a, b) in r["checked"] or (b, a) in r["checked"], f"edge {a}-{b} was never checked"
-    # the assembled path, as solve returns it (path-consistent Jacobians), passes the fine check at
-    # L points, although the trees grew with the coarse one at grow_L
-    q, y, J, _ = r["path"]
-    np.testing.assert_array_equal(q, np.stack([trees[w].q[i] for w, i in r["path_nodes"]]))
-    np.testing.assert_array_equal(y, np.stack([trees[w].y[i] for w, i in r["path_nodes"]]))
+    w, n_x, n_y, shared = s.solution.tolist()
+    for (ta, a), (tb, b) in zip(zip(tree[:-1], node[:-1]), zip(tree[1:], node[1:])):
+        if ta == tb:
+            assert s.parent[ta, b] == a or s.parent[ta, a] == b, f"{ta}:{a}-{b} is no tree edge"
+        else:
+            assert not shared and {(ta, a), (tb, b)} == {(w, n_x), (1 - w, n_y)}, "only the connection joins the trees"
+    assert s.alive[tree, node].all()
+    # the assembled path (path-consistent Jacobians) passes the fine check at L points, although the
+    # trees grew with the coarse one at grow_L
+    q, y, J = s.path_q[:K], s.path_y[:K], s.path_J[:K]
+    np.testing.assert_array_equal(q, s.tq[tree, node])
+    np.testing.assert_array_equal(y, s.ty[tree, node])
     assert st.grow_L < st.L
     e = vmrrt.check_edges(problem.spec, q[:-1], y[:-1], J[:-1], q[1:], y[1:], J[1:], L=st.L, margin_px=st.margin_px,
                           margin_rad=st.margin_rad, min_singular=st.min_singular, singular=True)
     assert bool(np.all(np.asarray(e.valid)))
     np.testing.assert_allclose(q[0], problem.start_q)
     np.testing.assert_allclose(q[-1], problem.goal_q)
-    return r, seed
+    return s, seed
 
 
 def test_few_fit_and_connect_slots_defer_and_still_connect(pinhole):
     """With 2 fit slots and 1 connect slot per round, matched extension ends wait for a later round and
     grown extensions go without a connect attempt; the path is still in order over checked edges."""
     problem, st = pinhole
-    r, _ = _solved_path(problem, st.replace(fit_slots=2, connect_slots=1, max_rounds=600))
-    assert r["stats"]["deferred"] > 0 and r["stats"]["unconnected"] > 0, dict(r["stats"])
+    s, _ = _solved_path(problem, st.replace(fit_slots=2, connect_slots=1, max_rounds=600))
+    assert s.stats[Stat.DEFERRED] > 0 and s.stats[Stat.UNCONNECTED] > 0, s.stats
 
 
 def test_path_order_across_trees_and_save_load(pinhole, tmp_path):
     problem, st = pinhole
-    r, seed = _solved_path(problem, st)
+    _, seed = _solved_path(problem, st)
     # save / load round trip of a solved plan
     p = _plan(problem, settings=st, seed=seed)
     assert p.solved, p.failure_reason
@@ -173,7 +186,7 @@ def test_path_order_across_trees_and_save_load(pinhole, tmp_path):
     d = p2.as_dict()
     assert set(d) == {"scene", "seed", "solved", "plan_time_s", "waypoints", "path_q", "path_s", "min_fov_margin_px",
                       "min_occlusion_margin_px", "measurements", "outliers_detected", "exploratory_motions",
-                      "failure_reason"}
+                      "failure_reason", "mode"}
     assert d["waypoints"] == len(d["path_q"]) == len(d["path_s"]) and d["min_fov_margin_px"] >= st.margin_px
 
 
@@ -188,7 +201,7 @@ def test_blocked_scene_terminates_with_reason():
 # ---- a pinhole observer without MuJoCo -----------------------------------------------------------
 
 PIN_SPEC = Spec(q_low=(-1.0,) * 4, q_high=(1.0,) * 4, image_size=(640, 480), ntarget=4, nobstacle=0)
-_TARGET = jnp.array([[0.12, 0.10, 0.0], [-0.1, 0.11, 0.0], [-0.11, -0.09, 0.0], [0.1, -0.12, 0.0]])
+PIN_TARGET = jnp.array([[0.12, 0.10, 0.0], [-0.1, 0.11, 0.0], [-0.11, -0.09, 0.0], [0.1, -0.12, 0.0]])
 
 
 def pinhole_observer(key, q):
@@ -197,7 +210,7 @@ def pinhole_observer(key, q):
     yaw, pitch, ext, roll = (q[:, i] for i in range(4))
     r = 1.5 + 0.2 * ext
     pos = jnp.stack([r * jnp.sin(0.4 * yaw), r * jnp.sin(0.3 * pitch), -r * jnp.cos(0.4 * yaw) * jnp.cos(0.3 * pitch)], -1)
-    rel = _TARGET[None] - pos[:, None]  # (B, 4, 3) camera at pos looking along +z (roughly at the target)
+    rel = PIN_TARGET[None] - pos[:, None]  # (B, 4, 3) camera at pos looking along +z (roughly at the target)
     c, s = jnp.cos(0.5 * roll)[:, None], jnp.sin(0.5 * roll)[:, None]
     x, y = c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1]
     z = rel[..., 2]
@@ -295,16 +308,43 @@ def test_nearest_node_search_matches_argmin_over_filled_rows():
     for cap, n in ((600, 1), (600, 257), (600, 600), (2048, 300)):  # 600: a buffer that is no multiple of a chunk
         tq = rng.integers(0, 5, (cap, 4)).astype(np.float32)  # small integers: many exact ties
         q = rng.integers(0, 5, (33, 4)).astype(np.float32)
-        got = jax.jit(lambda tq, n: birrt.argmin_filled(lambda a: jnp.sum((q[:, None] - a[None]) ** 2, -1), n, tq))(
+        got = jax.jit(lambda tq, n: argmin_filled(lambda a: jnp.sum((q[:, None] - a[None]) ** 2, -1), n, tq))(
             tq, jnp.int32(n))
         want = np.argmin(np.sum((q[:, None] - tq[None, :n]) ** 2, -1), axis=1)
         np.testing.assert_array_equal(np.asarray(got), want)
 
 
-def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out():
-    """``path_holds`` re-checks a connected path; a failing edge's child leaves its tree with its subtree."""
-    from vmrrt.model_free.planner.tree import CUT_Q, Tree
+def _hand_state(nodes, P=8, T=8, cap=16):
+    """A PlannerState holding hand-made trees: ``nodes[w]`` lists (row, q, y, J, parent) of tree w."""
+    from vmrrt.model_free.planner.state import N_REASONS, PlannerState
 
+    nq, ny = 4, 8
+    a = dict(tq=np.zeros((2, T, nq), np.float32), ty=np.zeros((2, T, ny), np.float32), tJ=np.zeros((2, T, ny, nq), np.float32),
+             parent=np.full((2, T), -1, np.int32), row=np.full((2, T), -3, np.int32), node_of=np.full((2, cap + 2), -1, np.int32))
+    for w, tree in enumerate(nodes):
+        for i, (row, q, y, J, parent) in enumerate(tree):
+            a["tq"][w, i], a["ty"][w, i], a["tJ"][w, i], a["parent"][w, i], a["row"][w, i] = q, y, J, parent, row
+            a["node_of"][w, row % (cap + 2)] = i
+    z = lambda *s, d=np.float32: np.zeros(s, d)  # noqa: E731
+    return PlannerState(mq=z(cap, nq), my=z(cap, ny), mv=z(cap, d=bool), free=z(cap, d=bool), label=z(cap, d=np.int8),
+                        count=np.int32(0), alive=np.ones((2, T), bool), tn=np.array([len(t) for t in nodes], np.int32),
+                        seen_lo=z(nq), seen_hi=z(nq), seen=np.bool_(False), pend_q=z(4, nq), pend_w=z(4, d=np.int32),
+                        pend_n=np.int32(0), req_q=z(2, nq), req_n=np.int32(0), key=jax.random.key(0),
+                        explore_key=jax.random.key(0), rounds=np.int32(0), samples=np.int32(0), stats=z(len(Stat), d=np.int32),
+                        reasons=z(N_REASONS, d=np.int32), status=np.int32(0), solution=z(4, d=np.int32), path_q=z(P, nq),
+                        path_y=z(P, ny), path_J=z(P, ny, nq), path_swapped=z(P, d=bool), path_n=np.int32(0), **a)
+
+
+def _resolve(spec, st, state, solution):
+    from vmrrt.model_free.planner.path import resolve
+    from vmrrt.model_free.validity import Thresholds
+
+    th = Thresholds(np.float32(st.margin_px), np.float32(st.margin_rad), np.float32(st.min_singular), np.int32(3))
+    return jax.device_get(resolve(spec, state.replace(solution=np.asarray(solution, np.int32)), th, st.L))
+
+
+def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out():
+    """``path.resolve`` re-checks a connected path; a failing edge's child leaves its tree with its subtree."""
     spec = PIN_SPEC
     J = np.vstack([np.eye(4), np.eye(4)]).astype(np.float32) * 200.0  # full rank, px/rad
     y0 = np.array([300, 220, 340, 220, 340, 260, 300, 260], np.float32)
@@ -312,39 +352,31 @@ def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out(
     def reading(q):
         return y0 + J @ q
 
-    def trees_with(y_mid):
-        start, goal = Tree(8, 4, 8, 8), Tree(8, 4, 8, 8)
+    def state_with(y_mid):
         q0, qm, q1 = np.zeros(4, np.float32), np.full(4, 0.05, np.float32), np.full(4, 0.1, np.float32)
-        start.add(-1, q0, reading(q0), J, True, -1)
-        m = start.add(7, qm, y_mid(qm), J, True, 0)
-        start.add(8, qm + 0.01, y_mid(qm + 0.01), J, True, m)  # a child of m: cut with it
-        goal.add(-2, q1, reading(q1), J, True, -1)
-        return [start, goal], m
+        start = [(-1, q0, reading(q0), J, -1), (7, qm, y_mid(qm), J, 0), (8, qm + 0.01, y_mid(qm + 0.01), J, 1)]  # 2: a child of 1
+        return _hand_state([start, [(-2, q1, reading(q1), J, -1)]])
 
-    stats = collections.Counter()
-    trees, m = trees_with(reading)
-    assert birrt.path_holds(spec, SHORT, trees, (0, m, 0, False), stats) is not None
+    s = _resolve(spec, SHORT, state_with(reading), (0, 1, 0, 0))
+    assert s.status == Status.SOLVED and s.path_n == 3
+    np.testing.assert_array_equal(s.path_q[:3], np.stack([np.zeros(4), np.full(4, 0.05), np.full(4, 0.1)]).astype(np.float32))
     outside = lambda q: reading(q) + np.float32(400.0)  # noqa: E731  every point right of the image
-    trees, m = trees_with(outside)
-    assert birrt.path_holds(spec, SHORT, trees, (0, m, 0, False), stats) is None
-    assert stats["paths_rejected"] == 1 and stats["nodes_cut"] == 2
-    assert trees[0].alive[:3].tolist() == [True, False, False]
-    assert np.all(trees[0].search_view()[0][1:3] == CUT_Q) and np.all(np.isnan(trees[0].search_view()[1][1:3]))
-    assert trees[0].add(7, np.zeros(4), y0, J, True, 0) == -1, "a cut data point does not re-enter its tree"
-    with pytest.raises(ValueError, match="root"):
-        trees[0].cut(0)
+    s = _resolve(spec, SHORT, state_with(outside), (0, 1, 0, 0))
+    assert s.status == Status.RUNNING and s.path_n == 0
+    assert s.stats[Stat.PATHS_REJECTED] == 1 and s.stats[Stat.NODES_CUT] == 2
+    assert s.alive[0, :3].tolist() == [True, False, False] and s.alive[1, 0]
+    tq, ty = s.search_view()
+    assert np.all(np.asarray(tq)[0, 1:3] == CUT_Q) and np.all(np.isnan(np.asarray(ty)[0, 1:3]))
 
 
 def test_lazy_checking_an_edge_the_coarse_check_passes_fails_the_path_recheck_and_is_cut():
-    """The trees grow with the ``grow_L``-point check; ``path_holds`` re-checks the path at ``L``.
+    """The trees grow with the ``grow_L``-point check; ``path.resolve`` re-checks the path at ``L``.
 
     The two ends' models disagree along joint 0 (J = base +- E), so the predicted readings bulge by
     ``2 t (1 - t) E dq`` towards the right image border: 195.9 px at the coarse points nearest the
     middle (t = 3/7), 199.1 px at the fine ones (t = 7/15). Point 1 starts 207.5 px from the border
     (safety margin 10 px): 11.6 px left at 8 points, 8.4 px at 16.
     """
-    from vmrrt.model_free.planner.tree import Tree
-
     spec, st = PIN_SPEC, SHORT
     assert (st.grow_L, st.L) == (8, 16)
     base = np.vstack([np.eye(4), np.eye(4)]).astype(np.float32) * 200.0  # px/rad
@@ -361,11 +393,29 @@ def test_lazy_checking_an_edge_the_coarse_check_passes_fails_the_path_recheck_an
     assert bool(e[st.grow_L].valid[0]) and not bool(e[st.L].valid[0])
     np.testing.assert_allclose(e[st.grow_L].fov_margin[0], 207.5 - 400 * 24 / 49, atol=0.05)
     np.testing.assert_allclose(e[st.L].fov_margin[0], 207.5 - 400 * 112 / 225, atol=0.05)
-    start, goal = Tree(8, 4, 8, 8), Tree(8, 4, 8, 8)
-    start.add(-1, np.zeros(4, np.float32), ya, Ja, True, -1)
-    m = start.add(7, dq, yb, Jb, True, 0)  # the edge the coarse check passed
     dg = np.array([0, 0.05, 0, 0], np.float32)
-    goal.add(-2, dq + dg, yb + Jb @ dg, Jb, True, -1)  # a consistent, clean connection
-    stats = collections.Counter()
-    assert birrt.path_holds(spec, st, [start, goal], (0, m, 0, False), stats) is None
-    assert stats["paths_rejected"] == 1 and stats["nodes_cut"] == 1 and not start.alive[m]
+    start = [(-1, np.zeros(4, np.float32), ya, Ja, -1), (7, dq, yb, Jb, 0)]  # the edge the coarse check passed
+    goal = [(-2, dq + dg, yb + Jb @ dg, Jb, -1)]  # a consistent, clean connection
+    s = _resolve(spec, st, _hand_state([start, goal]), (0, 1, 0, 0))
+    assert s.status == Status.RUNNING
+    assert s.stats[Stat.PATHS_REJECTED] == 1 and s.stats[Stat.NODES_CUT] == 1 and not s.alive[0, 1]
+
+
+def test_device_consistent_jacobians_match_the_numpy_reference():
+    from vmrrt.model_free.planner.consistency import consistent_jacobians as reference
+    from vmrrt.model_free.planner.path import consistent_jacobians
+
+    rng = np.random.default_rng(0)
+    K, P = 7, 10
+    q = np.cumsum(rng.normal(0, 0.05, (K, 4)), 0).astype(np.float32)
+    Jt = rng.normal(0, 200, (8, 4)).astype(np.float32)
+    y = (q @ Jt.T + rng.normal(0, 0.5, (K, 8))).astype(np.float32)
+    y[3, :2] = np.nan  # a point not delivered
+    J = np.repeat(Jt[None], K, 0) + rng.normal(0, 5, (K, 8, 4)).astype(np.float32)
+    J[2] *= -1.0  # gross
+    J[5, :, 1] += 3000.0  # gross
+    want_J, want = reference(q, y, J, 8)
+    pad = lambda a: np.concatenate([a, np.zeros((P - K,) + a.shape[1:], a.dtype)])  # noqa: E731
+    got_J, got = jax.device_get(consistent_jacobians(pad(q), pad(y), pad(J), np.int32(K), 8))
+    assert want.tolist()[:K] == got.tolist()[:K] and not got[K:].any() and want[[2, 5]].all()
+    np.testing.assert_allclose(got_J[:K], want_J, rtol=1e-6)

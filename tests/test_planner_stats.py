@@ -10,7 +10,6 @@ These are long runs on a CPU (marked ``slow``; still part of the suite).
 
 import os
 
-import numpy as np
 import pytest
 
 import vmrrt
@@ -23,14 +22,9 @@ SEEDS = range(30)
 POINTS_PER_EDGE = 20
 SETTINGS = PlannerSettings()
 
-# The 120 plans and the planned execution take about 6 minutes on the idle 2-core dev CPU (the
-# suite's own tests take 7): run with VMRRT_STATISTICAL=1. Last run (batch 64, trees grown with the
-# coarse grow_L = 8 edge check, paths re-checked at L = 16 with path-consistent Jacobians before they
-# are accepted): 30/30 solved at 0 % and 20 %, 29/30 at 30 %, every path clean under the re-check;
-# least squares at 30 %: 30/30 solved, 6 failing the re-check.
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(os.environ.get("VMRRT_STATISTICAL") != "1",
-                                 reason="statistical planner runs: set VMRRT_STATISTICAL=1")]
+# Each level's 30 plans are one batched call (``vmrrt.plan_batch``). The thresholds are the issue's:
+# >= 28/30 solved at 0 % and 20 %, >= 27/30 at 30 % with Tukey, every path clean under the re-check.
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +44,8 @@ def violations(world, plan) -> list[str]:
 
 def _run(scene, grader, outliers, estimator="tukey"):
     solved, bad = 0, []
-    for seed in SEEDS:
-        p = vmrrt.plan(scene, seed=seed, outlier_ratio=outliers, noise_px=0.5, estimator=estimator, settings=SETTINGS)
+    plans = vmrrt.plan_batch(scene, seeds=SEEDS, outlier_ratio=outliers, noise_px=0.5, estimator=estimator, settings=SETTINGS)
+    for seed, p in zip(SEEDS, plans):
         if p.solved:
             solved += 1
             v = violations(grader, p)

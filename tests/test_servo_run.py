@@ -84,14 +84,16 @@ def test_direct_fields_and_trajectories():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("VMRRT_STATISTICAL") != "1",
-                    reason="30 plans take long on CPU: set VMRRT_STATISTICAL=1 to run the planned statistical test")
 def test_planned_execution_succeeds_on_flagship():
-    """Flagship, seeds 0-29, 20 % outliers, 0.5 px noise: plan with seed s, execute it with rollout seed s."""
+    """Flagship, seeds 0-29, 20 % outliers, 0.5 px noise: plan with seed s (one batch), execute it with rollout seed s."""
     outcomes = []
-    for seed in range(30):
-        res = run(FLAGSHIP, seed=seed, rollouts=1, noise_px=NOISE, outlier_ratio=OUTLIERS)
-        outcomes.append("UNSOLVED" if res.grades is None else Outcome(int(res.grades.outcome[0])).name)
+    plans = vmrrt.plan_batch(FLAGSHIP, seeds=range(30), noise_px=NOISE, outlier_ratio=OUTLIERS)
+    for seed, plan in enumerate(plans):
+        if not plan.solved:
+            outcomes.append("UNSOLVED")
+            continue
+        res = run(FLAGSHIP, seed=seed, rollouts=1, noise_px=NOISE, outlier_ratio=OUTLIERS, plan=plan)
+        outcomes.append(Outcome(int(res.grades.outcome[0])).name)
     print(f"planned execution, 20 % outliers: {outcomes.count('SUCCESS')}/30 succeed", collections.Counter(outcomes))
     assert outcomes.count("SUCCESS") >= 28, outcomes
 

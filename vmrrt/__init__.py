@@ -21,10 +21,10 @@ from vmrrt.model_free.estimate import Estimate, estimate_jacobians
 from vmrrt.model_free.jacobian import broyden
 from vmrrt.model_free.explore import explore
 from vmrrt.model_free.validity import check_edges, check_points
-from vmrrt.model_free.planner import Plan, PlannerSettings, plan_with
+from vmrrt.model_free.planner import Plan, PlannerSettings, plan_batch_with, plan_with
 from vmrrt.model_free.servo import ServoSettings, Stop
 from vmrrt.world.grade import Outcome
-from vmrrt.app.simulate import plan
+from vmrrt.app.simulate import plan, plan_batch
 from vmrrt.app.run import RunResult, run
 
 __all__ = [
@@ -32,6 +32,6 @@ __all__ = [
     "Scene", "SceneError", "load_scene", "World",
     "Memory", "Estimate", "estimate_jacobians", "broyden", "explore",
     "check_points", "check_edges",
-    "Plan", "PlannerSettings", "plan", "plan_with",
+    "Plan", "PlannerSettings", "plan", "plan_with", "plan_batch", "plan_batch_with",
     "ServoSettings", "Stop", "Outcome", "RunResult", "run",
 ]

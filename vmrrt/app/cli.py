@@ -31,6 +31,17 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _seed_range(text: str) -> list[int]:
+    a, sep, b = text.partition("-")
+    try:
+        lo, hi = int(a), int(b if sep else a)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a seed range A-B (e.g. 0-99), got {text!r}") from None
+    if lo < 0 or hi < lo:
+        raise argparse.ArgumentTypeError(f"must be a range A-B with 0 <= A <= B, got {text!r}")
+    return list(range(lo, hi + 1))
+
+
 def _common(p):
     p.add_argument("scene", help="MJCF scene file, e.g. scenes/wam_occlusion.xml")
     p.add_argument("--seed", type=int, default=0)
@@ -59,6 +70,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=("huber", "tukey", "ls"), default="tukey")
     p.add_argument("--margin", type=_nonnegative, default=None, help="safety margin in pixels")
     p.add_argument("--out", metavar="PLAN.npz", help="save the plan")
+    p.add_argument("--seeds", type=_seed_range, default=None, metavar="A-B",
+                   help="plan seeds A..B (inclusive) in one batch; --json writes a JSON array of the plans")
     r = sub.add_parser("run", help="plan (or load, or skip) and execute with uncalibrated visual servoing")
     _common(r)
     r.add_argument("--rollouts", type=_positive_int, default=1)
@@ -67,7 +80,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _emit(obj: dict, path: str | None) -> None:
+def _emit(obj: dict | list, path: str | None) -> None:
     if path:
         with open(path, "w") as fh:
             json.dump(obj, fh, indent=2)
@@ -91,6 +104,15 @@ def _cmd_plan(args) -> None:
     import vmrrt
 
     kw = {} if args.margin is None else {"margin_px": args.margin}
+    if args.seeds is not None:
+        if args.out:
+            raise ValueError("--out saves one plan: give --seed, not --seeds")
+        plans = vmrrt.plan_batch(args.scene, seeds=args.seeds, outlier_ratio=args.outliers, noise_px=args.noise,
+                                 estimator=args.estimator, **kw)
+        solved = sum(p.solved for p in plans)
+        print(f"{solved}/{len(plans)} solved in {plans[0].batch_time_s:.2f} s ({plans[0].plan_time_s:.3f} s per plan)")
+        _emit([p.as_dict() for p in plans], args.json)
+        return
     plan = vmrrt.plan(args.scene, seed=args.seed, outlier_ratio=args.outliers, noise_px=args.noise,
                       estimator=args.estimator, **kw)
     d = plan.as_dict()

@@ -7,12 +7,54 @@ the model-free ``spec`` to the problem definition and to ``plan_with``.
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
-from vmrrt.app.worlds import resolve_scene, world_for
-from vmrrt.model_free.planner.birrt import plan_with
+from vmrrt.app.worlds import LRU, resolve_scene, world_for
+from vmrrt.model_free.planner.birrt import plan_batch_with, plan_with
 from vmrrt.model_free.planner.plan import Plan
 from vmrrt.model_free.planner.problem import define
 from vmrrt.model_free.planner.settings import PlannerSettings
+
+
+_READINGS = LRU(16)  # one readings function per camera: the compiled plan is keyed on it
+
+
+def observer_of(world) -> jax.tree_util.Partial:
+    """The world's ``observer()`` as a pytree: ``(key, q) -> y`` with the noise and the outlier ratio as bound
+    arrays, so that the compiled plan takes them as values (one compilation serves every world of a scene).
+
+    It measures as ``world.observer()`` does (the camera's traced measurement model)."""
+    cam = world.camera
+
+    def make():
+        def readings(noise_px, outlier_ratio, key, q):
+            return cam._observe(key, jnp.asarray(q, jnp.float32), noise_px, outlier_ratio).y
+
+        return readings
+
+    fn = _READINGS.get(cam, make)
+    return jax.tree_util.Partial(fn, jnp.float32(world.noise_px), jnp.float32(world.outlier_ratio))
+
+
+def _settings(settings, estimator, margin_px) -> PlannerSettings:
+    st = settings or PlannerSettings()
+    if not isinstance(st, PlannerSettings):
+        raise ValueError(f"settings must be PlannerSettings, got {type(st).__name__}")
+    if estimator is not None:
+        st = st.replace(estimator=estimator)
+    if margin_px is not None:
+        st = st.replace(margin_px=float(margin_px))
+    return st
+
+
+def plan_problem(scene, observer, seed: int, st: PlannerSettings) -> dict:
+    """``plan_with``'s per-problem arguments for a seed on a scene: start and goal taught, the memory pre-filled
+    through ``observer``."""
+    sc = resolve_scene(scene)
+    k_problem = jax.random.fold_in(jax.random.key(int(seed)), 0)  # plan_with folds in 1
+    pr = define(k_problem, observer, sc.spec, sc.start_q, sc.goal_q, st)
+    return dict(start_y=pr.start_y, goal_s=pr.goal_s, memory=pr.memory, start_q=pr.start_q, goal_q=pr.goal_q,
+                seed=int(seed), scene=sc.name, measurements=pr.measurements, exploratory_motions=pr.exploratory_motions)
 
 
 def plan(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0.0, estimator: str | None = None,
@@ -34,19 +76,26 @@ def plan(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 
       ``Plan`` (``Plan.as_dict()`` is the CLI's JSON object).
     """
     sc = resolve_scene(scene)
-    st = settings or PlannerSettings()
-    if not isinstance(st, PlannerSettings):
-        raise ValueError(f"settings must be PlannerSettings, got {type(st).__name__}")
-    if estimator is not None:
-        st = st.replace(estimator=estimator)
-    if margin_px is not None:
-        st = st.replace(margin_px=float(margin_px))
-    observer = world_for(sc, noise_px, outlier_ratio).observer()
-    k_problem = jax.random.fold_in(jax.random.key(int(seed)), 0)  # plan_with folds in 1
-    problem = define(k_problem, observer, sc.spec, sc.start_q, sc.goal_q, st)
-    return plan_with(observer, sc.spec, problem.start_y, problem.goal_s, problem.memory, start_q=problem.start_q,
-                     goal_q=problem.goal_q, settings=st, seed=seed, scene=sc.name,
-                     measurements=problem.measurements, exploratory_motions=problem.exploratory_motions)
+    st = _settings(settings, estimator, margin_px)
+    observer = observer_of(world_for(sc, noise_px, outlier_ratio))
+    pr = plan_problem(sc, observer, seed, st)
+    return plan_with(observer, sc.spec, pr.pop("start_y"), pr.pop("goal_s"), pr.pop("memory"), settings=st, **pr)
 
 
-__all__ = ["plan"]
+def plan_batch(scene, *, seeds, outlier_ratio: float = 0.0, noise_px: float = 0.0, estimator: str | None = None,
+               margin_px: float | None = None, settings: PlannerSettings | None = None) -> list[Plan]:
+    """``plan`` for many seeds in one batch (``vmrrt.plan_batch_with``): one ``Plan`` per seed, in order.
+
+    Each seed's plan is the one ``plan`` gives up to the batch's timing fields (``plan_time_s``:
+    the batch's wall time over its plans; ``batch_time_s``: the whole).
+    """
+    sc = resolve_scene(scene)
+    st = _settings(settings, estimator, margin_px)
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("plan_batch needs at least one seed")
+    observer = observer_of(world_for(sc, noise_px, outlier_ratio))
+    return plan_batch_with(observer, sc.spec, [plan_problem(sc, observer, s, st) for s in seeds], settings=st)
+
+
+__all__ = ["plan", "plan_batch", "plan_problem", "observer_of"]

@@ -40,12 +40,14 @@ class Plan:
       outliers_dropped:      matches dropped (no inlier neighbour)
       jacobians_replaced:    raw waypoints whose gross Jacobian estimate took a path neighbour's
                              (``vmrrt.model_free.planner.consistency``)
-      plan_time_s:           wall time of planning, compilation excluded
+      plan_time_s:           wall time of planning, compilation excluded (in a batch: the batch's over its plans)
       compile_time_s:        compilation while planning, any kernel (round, checks, smoother; 0 when cached)
       device_time_s:         time in the round kernel's calls
       explore_time_s:        time in exploration (observer calls)
       trees:                 both trees: {"start"|"goal": {q, y, J, inlier, parent, row, alive}}
       settings:              the settings used (a dict)
+      mode:                  "device" (the whole plan in one compiled loop) or "host" (rounds driven from Python)
+      batch_time_s:          planned in a batch: the batch's wall time, compilation excluded (0: alone)
     """
 
     q: np.ndarray
@@ -74,6 +76,8 @@ class Plan:
     explore_time_s: float = 0.0
     trees: dict = dataclasses.field(default_factory=dict)
     settings: dict = dataclasses.field(default_factory=dict)
+    mode: str = ""
+    batch_time_s: float = 0.0
 
     @property
     def waypoints(self) -> int:
@@ -102,7 +106,7 @@ class Plan:
             min_fov_margin_px=num(self.min_fov_margin_px), min_occlusion_margin_px=num(self.min_occlusion_margin_px),
             measurements=int(self.measurements), outliers_detected=int(self.outliers_detected),
             exploratory_motions=int(self.exploratory_motions),
-            failure_reason=None if self.solved else self.failure_reason,
+            failure_reason=None if self.solved else self.failure_reason, mode=self.mode,
         )
 
     def summary(self) -> str:

@@ -16,7 +16,7 @@ class PlannerSettings:
     """Settings of the robust visual-motor BiRRT.
 
     Sampling and growth:
-      batch:            random samples per round, one device call for all (static)
+      batch:            random samples per round, all at once in the round (static)
       fit_slots:        extension ends fitted per round at most (static; clamped to ``batch``): only ends
                         that match a memory sample need a robust fit (most land where no data is yet);
                         matched ends beyond this many are retried the next round
@@ -85,7 +85,7 @@ class PlannerSettings:
     Termination (any of):
       max_rounds:       rounds (the README gives the round counts of the benchmark plans)
       max_samples:      random samples drawn (None: no limit)
-      max_time_s:       wall-clock seconds after compilation (None: no limit; not reproducible)
+      max_time_s:       wall-clock seconds after compilation (None: no limit; not reproducible; host mode only)
       max_measurements: readings the planner may take through the observer, exploration and
                         teaching included
 

@@ -1,0 +1,87 @@
+"""Many plans in one call: ``vmrrt.plan_batch`` / ``plan_batch_with`` (vmap over plan slots, refilled, sharded)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import vmrrt
+from vmrrt.model_free.compile_clock import TRACES, compile_count
+from vmrrt.model_free.planner import PlannerSettings
+from vmrrt.model_free.planner.batch import default_slots, slot_count
+from vmrrt.world.grade import path_violations
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")
+ST = PlannerSettings()
+
+
+def _same(a, b):
+    assert a.solved == b.solved and a.rounds == b.rounds and a.samples == b.samples and a.measurements == b.measurements
+    for n in ("q", "s", "o", "J", "tree_sizes"):
+        np.testing.assert_array_equal(getattr(a, n), getattr(b, n), err_msg=n)
+
+
+def test_slot_count_buckets():
+    assert [slot_count(n, 64) for n in (1, 2, 3, 8, 9, 30, 64, 65, 1000)] == [1, 2, 4, 8, 16, 32, 64, 64, 64]
+    assert slot_count(100, max_slots=16) == 16 and slot_count(100) == default_slots()
+    with pytest.raises(ValueError, match="at least one"):
+        slot_count(0)
+
+
+def test_plan_batch_plans_each_seed_against_ground_truth_and_repeats_itself():
+    scene = vmrrt.load_scene(FLAGSHIP)
+    plans = vmrrt.plan_batch(scene, seeds=range(8), outlier_ratio=0.2, noise_px=0.5, settings=ST)
+    assert [p.seed for p in plans] == list(range(8)) and all(p.mode == "device" for p in plans)
+    assert sum(p.solved for p in plans) >= 7, [p.failure_reason for p in plans]
+    grader = vmrrt.World(scene)
+    for p in plans:
+        if p.solved:
+            assert path_violations(grader, p.q, 20) == [], p.seed
+        assert p.batch_time_s > 0 and p.plan_time_s == pytest.approx(p.batch_time_s / 8)
+    again = vmrrt.plan_batch(scene, seeds=range(8), outlier_ratio=0.2, noise_px=0.5, settings=ST)
+    for a, b in zip(plans, again):
+        _same(a, b)
+    # a seed planned alone in a batch of one: its rounds are its own, not the batch's
+    assert len({p.rounds for p in plans}) > 1
+    # the outlier ratio, the noise, the seeds and the number of problems within a bucket are values:
+    # nothing compiles again
+    traces, n_compiled = dict(TRACES), compile_count()
+    vmrrt.plan_batch(scene, seeds=range(10, 17), outlier_ratio=0.3, noise_px=0.7, settings=ST.replace(max_rounds=3))
+    assert dict(TRACES) == traces and compile_count() == n_compiled
+
+
+SHARDED = """
+import json, sys
+import jax
+import numpy as np
+import vmrrt
+from vmrrt.app.simulate import observer_of, plan_problem
+from vmrrt.model_free.planner import PlannerSettings, plan_batch_with
+assert jax.local_device_count() == 4, jax.devices()
+scene = vmrrt.load_scene(sys.argv[1])
+st = PlannerSettings(max_rounds=40)
+obs = observer_of(world_for(scene, 0.5, 0.2))
+problems = [plan_problem(scene, obs, seed, st) for seed in range(8)]
+a = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=True)
+b = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=False)
+same = all(x.rounds == y.rounds and np.array_equal(x.q, y.q) and np.array_equal(x.trees["start"]["q"], y.trees["start"]["q"])
+           and np.array_equal(x.trees["goal"]["J"], y.trees["goal"]["J"]) for x, y in zip(a, b))
+print(json.dumps(dict(same=bool(same), solved=[x.solved for x in a], rounds=[x.rounds for x in a])))
+"""
+
+
+def test_the_sharded_batch_equals_the_unsharded_one_on_4_cpu_devices():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-c", SHARDED, os.path.join(ROOT, "tests")], capture_output=True, text=True, env=env,
+                       timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["same"], out
+    assert all(out["solved"]), out
