@@ -62,6 +62,7 @@ import jax
 import numpy as np
 import vmrrt
 from vmrrt.app.simulate import observer_of, plan_problem
+from vmrrt.app.worlds import world_for
 from vmrrt.model_free.planner import PlannerSettings, plan_batch_with
 assert jax.local_device_count() == 4, jax.devices()
 scene = vmrrt.load_scene(sys.argv[1])
@@ -79,7 +80,7 @@ print(json.dumps(dict(same=bool(same), solved=[x.solved for x in a], rounds=[x.r
 def test_the_sharded_batch_equals_the_unsharded_one_on_4_cpu_devices():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    r = subprocess.run([sys.executable, "-c", SHARDED, os.path.join(ROOT, "tests")], capture_output=True, text=True, env=env,
+    r = subprocess.run([sys.executable, "-c", SHARDED, FLAGSHIP], capture_output=True, text=True, env=env,
                        timeout=1200)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])

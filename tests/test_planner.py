@@ -22,7 +22,8 @@ from vmrrt.model_free.planner.path import path_nodes
 from vmrrt.model_free.planner.proposals import argmin_filled
 from vmrrt.model_free.planner.state import CUT_Q, Stat, Status
 from vmrrt.model_free.teach import teach_consensus
-from vmrrt.model_free.planner.smooth import path_length, smooth
+from vmrrt.model_free.planner.finish import finish_paths
+from vmrrt.model_free.planner.smooth import path_length
 from vmrrt.types import Spec
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -254,16 +255,21 @@ def test_smoothing_shortens_and_keeps_every_margin(pinhole):
     q[1:-1:2, 1] += 0.04
     y = np.asarray(pinhole_observer(jax.random.key(0), jnp.asarray(q)))
     Js = np.broadcast_to(J, (len(q),) + J.shape).copy()
-    out = smooth(problem.spec, q, y, Js, st)
-    assert out is not None, "a free zig-zag should smooth"
-    qs, ys, chk = out
+    out = finish_paths(problem.spec, st.replace(shortcut=False), [(q, y, Js)])[0]
+    assert out["smoothed"], "a free zig-zag should smooth"
+    qs = out["q"]
+    assert len(qs) == len(q)
     np.testing.assert_array_equal(qs[[0, -1]], q[[0, -1]])
-    assert path_length(qs) < path_length(q) and np.all(chk["valid"])
+    assert path_length(qs) < path_length(q) and np.all(out["fov_margin"] >= st.margin_px)
     assert np.all(np.linalg.norm(qs - q, axis=1) <= st.smooth_radius + 1e-6)
-    # a path whose edges fail the check is never "smoothed" into one that is claimed valid
+    # the shortcut alone drops the zig-zag's corners
+    cut = finish_paths(problem.spec, st.replace(smooth=False), [(q, y, Js)])[0]
+    assert len(cut["q"]) < len(q) and not cut["smoothed"]
+    # a path whose edges fail the check is never "finished" into one that is claimed valid
     far = y.copy()
     far[:, 0::2] += 700.0  # every target point outside the image
-    assert smooth(problem.spec, q, far, Js, st) is None
+    with pytest.raises(RuntimeError, match="fails its own check"):
+        finish_paths(problem.spec, st, [(q, far, Js)])
 
 
 def test_teaching_survives_three_corrupted_readings_of_five():

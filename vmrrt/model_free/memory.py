@@ -68,12 +68,22 @@ class Memory:
 
     @classmethod
     def from_samples(cls, q, y, capacity: int | None = None) -> "Memory":
-        """A memory holding the samples ``q`` (n, nq), ``y`` (n, ny); capacity defaults to n."""
-        q, y = jnp.asarray(q), jnp.asarray(y)
-        if q.ndim != 2 or y.ndim != 2:
+        """A memory holding the samples ``q`` (n, nq), ``y`` (n, ny); capacity defaults to n.
+
+        Built on the host and transferred once: no compilation for any ``n`` (``add`` is an
+        eager scatter, compiled once per row count)."""
+        q, y = np.asarray(q, np.float32), np.asarray(y, np.float32)
+        if q.ndim != 2 or y.ndim != 2 or y.shape[0] != q.shape[0]:
             raise ValueError(f"from_samples expects q (n, nq) and y (n, ny), got {q.shape} and {y.shape}")
-        mem = cls.create(q.shape[0] if capacity is None else capacity, q.shape[1], y.shape[1])
-        return mem.add(q, y)
+        n = q.shape[0]
+        cap = n if capacity is None else int(capacity)
+        if n > cap:
+            raise ValueError(f"memory overflow: {n} samples for capacity {cap}")
+        empty = cls.create(cap, q.shape[1], y.shape[1])  # validates the sizes
+        ok = np.all(np.isfinite(q), axis=1)
+        mq, my, mv = np.zeros((cap, q.shape[1]), np.float32), np.full((cap, y.shape[1]), np.nan, np.float32), np.zeros(cap, bool)
+        mq[:n], my[:n], mv[:n] = np.where(ok[:, None], q, 0.0), y, ok
+        return empty.replace(q=jnp.asarray(mq), y=jnp.asarray(my), valid=jnp.asarray(mv), count=jnp.asarray(n, jnp.int32))
 
     @property
     def npts(self) -> int:

@@ -9,8 +9,8 @@ from vmrrt.model_free.planner.birrt import plan_batch_with, plan_with
 from vmrrt.model_free.planner.plan import Plan
 from vmrrt.model_free.planner.problem import Problem, define
 from vmrrt.model_free.planner.settings import PlannerSettings
-from vmrrt.model_free.planner.shortcut import shortcut
+from vmrrt.model_free.planner.finish import finish_paths
 from vmrrt.model_free.planner.state import PlannerState, Status
 
 __all__ = ["plan_with", "plan_batch_with", "Plan", "PlannerSettings", "PlannerState", "Status", "Problem", "define",
-           "shortcut"]
+           "finish_paths"]

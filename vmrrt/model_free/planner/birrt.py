@@ -46,8 +46,7 @@ from vmrrt.model_free.memory import Memory
 from vmrrt.model_free.planner import batch, loop
 from vmrrt.model_free.planner.plan import Plan
 from vmrrt.model_free.planner.settings import PlannerSettings
-from vmrrt.model_free.planner.shortcut import shortcut
-from vmrrt.model_free.planner.smooth import smooth
+from vmrrt.model_free.planner.finish import finish_paths
 from vmrrt.model_free.planner.state import Stat, Status, reason_name
 from vmrrt.types import Spec
 
@@ -91,7 +90,7 @@ def plan_with(observer, spec: Spec, start_y, goal_s, memory: Memory, *, start_q,
                                measurements=measurements, exploratory_motions=exploratory_motions)
     state, times = loop.run(observer, spec, state, st, mode)
     r = dict(_result(jax.device_get(state), st, times), mode=mode)
-    plan = _finish(spec, st, r, seed=seed, scene=scene)
+    plan = _finish(spec, st, r, _finish_all(spec, st, [r])[0], seed=seed, scene=scene)
     total = time.perf_counter() - t0
     # every kernel compiled while planning (round, checks, smoother); JAX times spans by the wall clock
     compile_s = min(compile_seconds() - c0, total)
@@ -147,8 +146,9 @@ def plan_batch_with(observer, spec: Spec, problems, *, settings: PlannerSettings
             raise ValueError(f"problem {i}: {e}") from None
     finals, times = batch.run_batch(observer, spec, states, st, max_slots=max_slots, shard=shard)
     per = {n: times[n] / len(problems) for n in ("compile_s", "device_s")}
-    plans = [_finish(spec, st, dict(_result(f, st, dict(per, explore_s=0.0)), mode="device"), seed=pr["seed"],
-                     scene=pr.get("scene", "")) for f, pr in zip(finals, problems)]
+    results = [dict(_result(f, st, dict(per, explore_s=0.0)), mode="device") for f in finals]
+    finished = _finish_all(spec, st, results, n_slots=times["slots"])
+    plans = [_finish(spec, st, r, f, seed=pr["seed"], scene=pr.get("scene", "")) for r, f, pr in zip(results, finished, problems)]
     total = time.perf_counter() - t0
     compile_s = min(compile_seconds() - c0, total)
     return [dataclasses.replace(p, plan_time_s=(total - compile_s) / len(plans), compile_time_s=compile_s,
@@ -167,8 +167,15 @@ def _key(seed) -> jax.Array:
     return jax.random.fold_in(jax.random.key(int(seed)), 1)
 
 
-def _finish(spec: Spec, st: PlannerSettings, r: dict, *, seed, scene: str) -> Plan:
-    """The ``Plan`` of a raw result: the path shortcut and smoothed (each edge re-checked at ``L``)."""
+def _finish_all(spec: Spec, st: PlannerSettings, results: list[dict], n_slots: int = 1) -> list[dict]:
+    """The solved results' paths shortcut and smoothed in one batched call (``finish_paths``)."""
+    solved = [r for r in results if r["path"] is not None]
+    done = iter(finish_paths(spec, st, [r["path"][:3] for r in solved], n_slots=n_slots))
+    return [next(done) if r["path"] is not None else None for r in results]
+
+
+def _finish(spec: Spec, st: PlannerSettings, r: dict, finished: dict | None, *, seed, scene: str) -> Plan:
+    """The ``Plan`` of a raw result and its finished path (``finish_paths``; None when unsolved)."""
     trees = r["trees"]
     q = np.zeros((0, spec.nq), np.float32)
     y = np.zeros((0, spec.ny), np.float32)
@@ -176,15 +183,10 @@ def _finish(spec: Spec, st: PlannerSettings, r: dict, *, seed, scene: str) -> Pl
     fov = occ = np.zeros(0, np.float32)
     raw = 0
     swapped = np.zeros(0, bool)
-    if r["path"] is not None:
-        q, y, J, swapped = r["path"]  # path-consistent Jacobians, every edge re-checked at L
-        raw = len(q)
-        keep, chk = shortcut(spec, q, y, J, st)
-        q, y, J = q[keep], y[keep], J[keep]
-        smoothed = smooth(spec, q, y, J, st) if st.smooth else None
-        if smoothed is not None:
-            q, y, chk = smoothed
-        fov, occ = chk["fov_margin"].astype(np.float32), chk["occlusion_margin"].astype(np.float32)
+    if finished is not None:
+        raw, swapped = len(r["path"][0]), r["path"][3]  # path-consistent Jacobians, every edge re-checked at L
+        q, y, J = finished["q"], finished["y"], finished["J"]
+        fov, occ = finished["fov_margin"].astype(np.float32), finished["occlusion_margin"].astype(np.float32)
     label = r["label"]
     stats = r["stats"]
     return Plan(

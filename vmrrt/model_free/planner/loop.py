@@ -82,7 +82,7 @@ def initial_state(spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goal_
     mq = np.zeros((cap, spec.nq), np.float32)
     my = np.full((cap, spec.ny), np.nan, np.float32)
     mv = np.zeros(cap, bool)
-    mq[:count], my[:count], mv[:count] = np.asarray(memory.q[:count]), np.asarray(memory.y[:count]), np.asarray(memory.valid[:count])
+    mq[:count], my[:count], mv[:count] = (np.asarray(a)[:count] for a in (memory.q, memory.y, memory.valid))
     dmem = Memory(q=jnp.asarray(mq), y=jnp.asarray(my), valid=jnp.asarray(mv), count=jnp.int32(count), capacity=cap,
                   nq=spec.nq, ny=spec.ny)
     key, k_init = jax.random.split(key)

@@ -132,7 +132,7 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
     n = len(ty) + len(ey)
     if n > st.memory_capacity:
         raise ValueError(f"prefill makes {n} samples, more than settings.memory_capacity={st.memory_capacity}")
-    memory = Memory.create(st.memory_capacity, spec.nq, spec.ny).add(np.concatenate([tq, eq]), np.concatenate([ty, ey]))
+    memory = Memory.from_samples(np.concatenate([tq, eq]), np.concatenate([ty, ey]), capacity=st.memory_capacity)
     return Problem(observer=observer, spec=spec, start_q=ends[0], goal_q=ends[1], start_y=med[0],
                    goal_s=med[1, : spec.ns], memory=memory, measurements=n, exploratory_motions=len(ey))
 

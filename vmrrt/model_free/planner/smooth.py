@@ -4,24 +4,20 @@ The interior waypoints move by ``delta_k`` (at most ``smooth_radius`` each, so t
 local model ``y_k + J_k delta_k`` still predicts its readings); the end points stay. The loss is
 the squared path length plus a quadratic barrier that grows when a margin predicted along an
 edge (``vmrrt.model_free.validity``'s FOV, occlusion and joint margins at ``BARRIER_POINTS`` points) comes within
-``smooth_buffer`` of the safety margin. The result is re-checked by the planner's own edge check
-(``vmrrt.model_free.planner.shortcut.edge_checks``); smoothing is kept only when every edge passes and the
-path got shorter, so it can never bring a margin below the safety margin.
+``smooth_buffer`` of the safety margin. The result is re-checked at ``L`` points
+(``vmrrt.model_free.planner.finish``); smoothing is kept only when every edge passes and the path got
+shorter, so it can never bring a margin below the safety margin.
 
 The barrier samples each edge at ``BARRIER_POINTS`` (8) points, the final check at ``L`` (16).
 """
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from vmrrt.model_free.planner.settings import PlannerSettings
-from vmrrt.model_free.planner.shortcut import edge_checks
 from vmrrt.types import Spec
 from vmrrt.model_free.validity import UNBOUNDED, UNDECIDED_PX, edge_points, fov_margin, joint_margin, occlusion_margin
 
@@ -34,17 +30,12 @@ def path_length(q: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=1)))
 
 
-def _bucket(K: int) -> int:
-    """Waypoint rows of the compiled optimiser: the next power of two >= K, at least 8."""
-    return max(8, 1 << (K - 1).bit_length())
+def descent(spec: Spec, K: int, L: int, steps: int):
+    """``run(q, y, J, movable, w, radius, lr) -> delta`` (K, nq): the optimisation of one path (pure, to jit or vmap).
 
-
-@functools.lru_cache(maxsize=None)
-def _optimiser(spec: Spec, K: int, L: int, steps: int):
-    """The jitted optimisation for one spec, waypoint bucket, edge resolution and step count.
-
-    Paths shorter than the bucket repeat their last waypoint (zero-length edges); ``movable`` (K,)
-    says which waypoints may move (the interior of the real path)."""
+    ``K`` waypoint slots (a shorter path repeats its last waypoint: zero-length edges), ``L``
+    barrier points per edge, ``steps`` Adam steps; ``movable`` (K,) says which waypoints may move
+    (the interior of the real path); ``w`` is ``(margin_px, margin_rad, smooth_buffer, smooth_weight)``."""
     lo, hi = (jnp.asarray(v, jnp.float32) for v in spec.limits)
 
     def margins(q, y, J, q1, y1, J1):
@@ -89,38 +80,7 @@ def _optimiser(spec: Spec, K: int, L: int, steps: int):
         (delta, _), _ = jax.lax.scan(body, (delta, opt.init(delta)), None, length=steps)
         return delta
 
-    return jax.jit(run)
+    return run
 
 
-def smooth(spec: Spec, q, y, J, st: PlannerSettings) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None:
-    """Smoothed waypoints, or None when smoothing would not keep every edge valid and shorten the path.
-
-    Args:
-      spec:   scene spec
-      q, y, J: waypoints (K, nq), (K, ny), (K, ny, nq), their edges already checked
-      st:     settings (``smooth_steps``, ``smooth_radius``, ``smooth_lr``, ``smooth_buffer``, margins, ``L``)
-
-    Returns:
-      (q, y) of the smoothed waypoints (J unchanged) and the checks of their edges, or None.
-    """
-    K = len(q)
-    if K < 3:
-        return None
-    q, y, J = (np.asarray(a, np.float32) for a in (q, y, J))
-    w = jnp.asarray([st.margin_px, st.margin_rad, st.smooth_buffer, st.smooth_weight], jnp.float32)
-    Kb = _bucket(K)
-    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], Kb - K, axis=0)])  # noqa: E731
-    movable = (np.arange(Kb) > 0) & (np.arange(Kb) < K - 1)
-    delta = np.asarray(_optimiser(spec, Kb, min(st.L, BARRIER_POINTS), st.smooth_steps)(pad(q), pad(y), pad(J), movable, w,
-                                                                   np.float32(st.smooth_radius), np.float32(st.smooth_lr)))[:K]
-    if not np.all(np.isfinite(delta)):
-        return None
-    qs = q + delta
-    ys = y + np.einsum("kij,kj->ki", J, delta)
-    chk = edge_checks(spec, qs, ys, J, [(i, i + 1) for i in range(K - 1)], st)
-    if not np.all(chk["valid"]) or path_length(qs) >= path_length(q):
-        return None
-    return qs, ys, chk
-
-
-__all__ = ["smooth", "path_length"]
+__all__ = ["descent", "path_length", "BARRIER_POINTS"]

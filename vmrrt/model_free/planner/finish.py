@@ -1,0 +1,167 @@
+"""A connected path made short and smooth on the device: shortcut, optax smoothing, the final check.
+
+One jitted call finishes the solved paths of a whole batch (``vmap`` over paths), padded to a
+few fixed shapes: ``Kb`` waypoint slots (a power of two, at least ``MIN_SLOTS``) and ``n`` paths
+(a power of two). For each path:
+
+1. **shortcut**: every edge ``(i, j)`` with ``0 < j - i <= WINDOW`` and, beyond the path's own
+   edges, at most ``shortcut_max`` long in joint space (the edge check predicts readings with the
+   end points' Jacobians, which hold over short edges only) is checked at ``L`` points; the
+   shortest path over the edges that pass (dynamic programming on the waypoint order) is kept;
+2. **smoothing** (``settings.smooth``): ``vmrrt.model_free.planner.smooth``'s optax descent;
+   the result is re-checked at ``L`` points and kept only when every edge passes and the path got
+   shorter, so no margin of a returned path is ever below the safety margin.
+
+Shapes: ``n`` paths, ``Kb`` waypoint slots (a path of K waypoints repeats its last one), ``W``
+the shortcut window.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vmrrt.model_free.compile_clock import TRACES
+from vmrrt.model_free.planner.settings import PlannerSettings
+from vmrrt.model_free.planner.smooth import BARRIER_POINTS, descent
+from vmrrt.model_free.validity import Thresholds, check_edge
+from vmrrt.types import Spec
+
+WINDOW = 8  # shortcut edges reach at most this many waypoints ahead
+MIN_SLOTS = 32  # fewest waypoint slots of the compiled call (raw paths have 15-30 waypoints)
+
+
+def slots(K: int) -> int:
+    """Waypoint slots for a path of K waypoints: the power of two at or above K, at least ``MIN_SLOTS``."""
+    return max(MIN_SLOTS, 1 << (max(K, 1) - 1).bit_length())
+
+
+def _edges(spec: Spec, q, y, J, a, b, th: Thresholds, L: int):
+    """Edges ``a -> b`` (index arrays of one shape) checked at L points: EdgeValidity of that shape."""
+    flat = lambda i: i.reshape(-1)  # noqa: E731
+    ev = jax.vmap(lambda i, j: check_edge(spec, q[i], y[i], J[i], q[j], y[j], J[j], th, L, True))(flat(a), flat(b))
+    return jax.tree.map(lambda v: v.reshape(a.shape), ev)
+
+
+def shortcut_one(spec: Spec, q, y, J, K, th: Thresholds, shortcut_max, L: int, enabled: bool):
+    """The shortest sub-path over edges that pass; returns (keep (Kb,) bool, kept K)."""
+    Kb = q.shape[0]
+    W = WINDOW if enabled else 1
+    i = jnp.arange(Kb)[:, None]
+    j = i + jnp.arange(1, W + 1)[None]  # (Kb, W)
+    jc = jnp.minimum(j, Kb - 1)
+    ev = _edges(spec, q, y, J, jnp.broadcast_to(i, j.shape), jc, th, L)
+    length = jnp.linalg.norm(q[jc] - q[i], axis=-1)
+    usable = (j < K) & ((j == i + 1) | (length <= shortcut_max)) & ev.valid
+
+    def step(jj, c):
+        cost, prev = c
+        src = jj - jnp.arange(1, W + 1)
+        ok = (src >= 0) & usable[jnp.maximum(src, 0), jnp.arange(W)]
+        via = jnp.where(ok, cost[jnp.maximum(src, 0)] + length[jnp.maximum(src, 0), jnp.arange(W)], jnp.inf)
+        b = jnp.argmin(via)
+        return cost.at[jj].set(via[b]), prev.at[jj].set(src[b])
+
+    cost, prev = jax.lax.fori_loop(1, Kb, step, (jnp.full(Kb, jnp.inf).at[0].set(0.0), jnp.full(Kb, -1, jnp.int32)))
+    reached = jnp.isfinite(cost[jnp.maximum(K - 1, 0)])
+
+    def back(c):
+        node, keep = c
+        return prev[node], keep.at[node].set(True)
+
+    _, keep = jax.lax.while_loop(lambda c: c[0] > 0, back, (K - 1, jnp.zeros(Kb, bool).at[0].set(True)))
+    keep = jnp.where(reached, keep, jnp.arange(Kb) < K)  # a path edge failed its check: keep the path as it is
+    return keep, jnp.sum(keep).astype(jnp.int32)
+
+
+def _compact(keep, *arrays):
+    """The rows of ``arrays`` where ``keep``, first, then the last kept row repeated."""
+    Kb = keep.shape[0]
+    order = jnp.argsort(~keep, stable=True)
+    n = jnp.sum(keep)
+    idx = jnp.where(jnp.arange(Kb) < n, order, order[jnp.maximum(n - 1, 0)])
+    return tuple(a[idx] for a in arrays)
+
+
+def _path_length(q, K):
+    d = jnp.linalg.norm(jnp.diff(q, axis=0), axis=1)
+    return jnp.sum(jnp.where(jnp.arange(q.shape[0] - 1) < K - 1, d, 0.0))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _finish(spec: Spec, static: tuple, q, y, J, K, w):
+    """Every path of the batch shortcut, smoothed and checked: (q, y, K, fov, occ, smoothed) per path."""
+    TRACES["finish"] += 1
+    L, steps, do_shortcut, do_smooth = static
+    margin_px, margin_rad, min_singular, shortcut_max, radius, lr, buffer, weight = (w[i] for i in range(8))
+    th = Thresholds(margin_px, margin_rad, min_singular, jnp.int32(3))
+    run = descent(spec, q.shape[1], min(L, BARRIER_POINTS), steps)
+
+    def one(q, y, J, K):
+        Kb = q.shape[0]
+        keep, K = shortcut_one(spec, q, y, J, K, th, shortcut_max, L, do_shortcut)
+        q, y, J = _compact(keep, q, y, J)
+        k = jnp.arange(Kb)
+        a, b = k[:-1], k[1:]
+        if do_smooth:
+            movable = (k > 0) & (k < K - 1)
+            delta = run(q, y, J, movable, jnp.stack([margin_px, margin_rad, buffer, weight]), radius, lr)
+            qs, ys = q + delta, y + jnp.einsum("kij,kj->ki", J, delta)
+            ev = _edges(spec, qs, ys, J, a, b, th, L)
+            live = a < K - 1
+            better = (jnp.all(ev.valid | ~live) & jnp.all(jnp.isfinite(delta)) & (K >= 3)
+                      & (_path_length(qs, K) < _path_length(q, K)))
+            q, y = jnp.where(better, qs, q), jnp.where(better, ys, y)
+        else:
+            better = jnp.bool_(False)
+        ev = _edges(spec, q, y, J, a, b, th, L)
+        return q, y, J, K, ev.fov_margin, ev.occlusion_margin, ev.valid, better
+
+    return jax.vmap(one)(q, y, J, K)
+
+
+def finish_paths(spec: Spec, st: PlannerSettings, paths: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                 n_slots: int = 1) -> list[dict]:
+    """The returned form of connected paths (each edge already passed its re-check at ``L``).
+
+    Args:
+      spec:    scene spec
+      st:      settings (``shortcut``, ``shortcut_max``, ``smooth*``, margins, ``L``)
+      paths:   per path ``(q (K, nq), y (K, ny), J (K, ny, nq))``, path-consistent Jacobians
+      n_slots: paths per compiled call at least (a batch passes its slot count, so one shape serves it)
+
+    Returns:
+      per path a dict: ``q`` (K', nq), ``y`` (K', ny), ``J`` (K', ny, nq), ``fov_margin`` and
+      ``occlusion_margin`` of its edges (K' - 1,), ``smoothed`` (bool).
+
+    Raises:
+      RuntimeError: a returned edge that fails its own check (never expected: the shortcut keeps only
+        edges that pass, smoothing only results that pass).
+    """
+    if not paths:
+        return []
+    Kb = slots(max(len(p[0]) for p in paths))
+    n = max(1 << (len(paths) - 1).bit_length(), 1 << (max(n_slots, 1) - 1).bit_length())
+    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], Kb - len(a), 0)])  # noqa: E731
+    rows = [tuple(pad(np.asarray(a, np.float32)) for a in p) for p in paths]
+    rows += [rows[0]] * (n - len(rows))
+    q, y, J = (np.stack([r[i] for r in rows]) for i in range(3))
+    K = np.array([len(p[0]) for p in paths] + [len(paths[0][0])] * (n - len(paths)), np.int32)
+    w = np.array([st.margin_px, st.margin_rad, st.min_singular, st.shortcut_max, st.smooth_radius, st.smooth_lr,
+                  st.smooth_buffer, st.smooth_weight], np.float32)
+    out = jax.device_get(_finish(spec, (st.L, st.smooth_steps, st.shortcut, st.smooth), q, y, J, K, w))
+    result = []
+    for i in range(len(paths)):
+        k = int(out[3][i])
+        valid = out[6][i][: k - 1]
+        if not np.all(valid):
+            raise RuntimeError(f"path {i}: a finished edge fails its own check (edges {np.nonzero(~valid)[0].tolist()})")
+        result.append(dict(q=out[0][i][:k], y=out[1][i][:k], J=out[2][i][:k], fov_margin=out[4][i][: k - 1],
+                           occlusion_margin=out[5][i][: k - 1], smoothed=bool(out[7][i])))
+    return result
+
+
+__all__ = ["finish_paths", "shortcut_one", "slots", "WINDOW", "MIN_SLOTS"]
