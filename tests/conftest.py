@@ -32,6 +32,24 @@ def blocked_scene():
 
 
 @pytest.fixture(scope="session")
+def flagship_plans(flagship):
+    """``get(outliers, estimator="tukey")``: the flagship's plans of seeds 0-29 at 0.5 px noise, one batch
+    (``vmrrt.plan_batch``), planned once per session (the statistical and planned-execution tests share them)."""
+    import vmrrt
+
+    cache = {}
+
+    def get(outliers: float, estimator: str = "tukey"):
+        key = (float(outliers), estimator)
+        if key not in cache:
+            cache[key] = vmrrt.plan_batch(flagship, seeds=range(30), outlier_ratio=outliers, noise_px=0.5,
+                                          estimator=estimator)
+        return cache[key]
+
+    return get
+
+
+@pytest.fixture(scope="session")
 def world(flagship):
     """Noise-free, outlier-free world of the flagship scene."""
     return World(flagship)

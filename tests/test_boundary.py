@@ -6,7 +6,6 @@ keeps its names.
 """
 
 import ast
-import os
 import pathlib
 
 import pytest

@@ -8,33 +8,22 @@ obstacle in 3D (ray casts), the joint limits, and no arm-environment contact (C 
 These are long runs on a CPU (marked ``slow``; still part of the suite).
 """
 
-import os
 
 import pytest
 
 import vmrrt
-from vmrrt.model_free.planner import PlannerSettings
 from vmrrt.world.grade import path_violations
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")
-SEEDS = range(30)
 POINTS_PER_EDGE = 20
-SETTINGS = PlannerSettings()
 
-# Each level's 30 plans are one batched call (``vmrrt.plan_batch``). The thresholds are the issue's:
+# Each level's 30 plans are one batched call (``vmrrt.plan_batch``, the session fixture ``flagship_plans``). The thresholds are the issue's:
 # >= 28/30 solved at 0 % and 20 %, >= 27/30 at 30 % with Tukey, every path clean under the re-check.
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def scene():
-    return vmrrt.load_scene(FLAGSHIP)
-
-
-@pytest.fixture(scope="module")
-def grader(scene):
-    return vmrrt.World(scene)
+def grader(flagship):
+    return vmrrt.World(flagship)
 
 
 def violations(world, plan) -> list[str]:
@@ -42,10 +31,10 @@ def violations(world, plan) -> list[str]:
     return path_violations(world, plan.q, POINTS_PER_EDGE)
 
 
-def _run(scene, grader, outliers, estimator="tukey"):
+def _run(flagship_plans, grader, outliers, estimator="tukey"):
     solved, bad = 0, []
-    plans = vmrrt.plan_batch(scene, seeds=SEEDS, outlier_ratio=outliers, noise_px=0.5, estimator=estimator, settings=SETTINGS)
-    for seed, p in zip(SEEDS, plans):
+    plans = flagship_plans(outliers, estimator)
+    for seed, p in enumerate(plans):
         if p.solved:
             solved += 1
             v = violations(grader, p)
@@ -55,16 +44,16 @@ def _run(scene, grader, outliers, estimator="tukey"):
 
 
 @pytest.mark.parametrize("outliers", [0.0, 0.2])
-def test_flagship_success_and_ground_truth(scene, grader, outliers):
-    solved, bad = _run(scene, grader, outliers)
+def test_flagship_success_and_ground_truth(flagship_plans, grader, outliers):
+    solved, bad = _run(flagship_plans, grader, outliers)
     print(f"{outliers:.0%} outliers: {solved}/30 solved, {len(bad)} fail the ground-truth re-check {bad}")
     assert not bad, f"paths that fail the ground-truth re-check: {bad}"
     assert solved >= 28, f"{solved}/30 solved at {outliers:.0%} outliers"
 
 
-def test_flagship_30_percent_robust_versus_least_squares(scene, grader):
-    solved, bad = _run(scene, grader, 0.3)
-    ls_solved, ls_bad = _run(scene, grader, 0.3, estimator="ls")
+def test_flagship_30_percent_robust_versus_least_squares(flagship_plans, grader):
+    solved, bad = _run(flagship_plans, grader, 0.3)
+    ls_solved, ls_bad = _run(flagship_plans, grader, 0.3, estimator="ls")
     print(f"30% outliers: tukey {solved}/30 solved, {len(bad)} fail the re-check; "
           f"ls {ls_solved}/30 solved, {len(ls_bad)} fail the re-check ({len(ls_bad) / max(ls_solved, 1):.0%})")
     assert not bad, f"robust paths that fail the ground-truth re-check: {bad}"

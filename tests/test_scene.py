@@ -1,7 +1,6 @@
 """load_scene: each broken convention fails with a message naming the problem."""
 
 import re
-import shutil
 
 import pytest
 

@@ -84,10 +84,10 @@ def test_direct_fields_and_trajectories():
 
 
 @pytest.mark.slow
-def test_planned_execution_succeeds_on_flagship():
+def test_planned_execution_succeeds_on_flagship(flagship_plans):
     """Flagship, seeds 0-29, 20 % outliers, 0.5 px noise: plan with seed s (one batch), execute it with rollout seed s."""
     outcomes = []
-    plans = vmrrt.plan_batch(FLAGSHIP, seeds=range(30), noise_px=NOISE, outlier_ratio=OUTLIERS)
+    plans = flagship_plans(OUTLIERS)
     for seed, plan in enumerate(plans):
         if not plan.solved:
             outcomes.append("UNSOLVED")

@@ -21,7 +21,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import os
-import time
 
 import jax
 import jax.numpy as jnp
