@@ -66,11 +66,11 @@ from vmrrt.app.worlds import world_for
 from vmrrt.model_free.planner import PlannerSettings, plan_batch_with
 assert jax.local_device_count() == 4, jax.devices()
 scene = vmrrt.load_scene(sys.argv[1])
-st = PlannerSettings(max_rounds=40)
+st = PlannerSettings()
 obs = observer_of(world_for(scene, 0.5, 0.2))
 problems = [plan_problem(scene, obs, seed, st) for seed in range(8)]
-a = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=True)
-b = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=False)
+a = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=8, shard=True)  # 2 slots on each of 4 devices
+b = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=2, shard=False)  # 2 slots on one device
 same = all(x.rounds == y.rounds and np.array_equal(x.q, y.q) and np.array_equal(x.trees["start"]["q"], y.trees["start"]["q"])
            and np.array_equal(x.trees["goal"]["J"], y.trees["goal"]["J"]) for x, y in zip(a, b))
 print(json.dumps(dict(same=bool(same), solved=[x.solved for x in a], rounds=[x.rounds for x in a])))

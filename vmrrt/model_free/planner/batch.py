@@ -6,7 +6,9 @@ rounds of every running slot (a finished slot keeps its state) until some slot f
 problems wait, or until every slot has finished; the host then swaps the finished slots' states
 for the waiting problems' initial states and calls again. So a batch costs about the rounds of
 its plans divided by ``S``, not ``S`` times its slowest plan. The slot axis is sharded over the
-local devices (a 1-D mesh) when there are several and they divide ``S``.
+local devices (a 1-D mesh) when there are several and they divide ``S``: under ``shard_map`` each
+device loops over its own ``S / devices`` slots, so it runs the program that one device runs with
+that many slots, and the plans are the same (``tests/test_plan_batch.py``).
 
 Shapes: ``S`` slots; every ``PlannerState`` leaf gets a leading slot axis.
 """
@@ -28,6 +30,7 @@ from vmrrt.model_free.planner.state import PlannerState, Status
 from vmrrt.types import Spec
 
 CPU_SLOTS, ACCELERATOR_SLOTS = 8, 1024
+AXIS = "plans"  # the mesh axis of the slots
 
 
 def default_slots() -> int:
@@ -44,11 +47,9 @@ def slot_count(n: int, max_slots: int | None = None) -> int:
     return min(1 << (n - 1).bit_length(), 1 << (m - 1).bit_length())
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1), donate_argnums=2)
-def _plans(spec: Spec, st: PlannerSettings, states: PlannerState, pvec, waiting, observer) -> PlannerState:
+def _loop(spec: Spec, st: PlannerSettings, states: PlannerState, pvec, waiting, observer) -> PlannerState:
     """Rounds of every running slot (a finished one keeps its state) until one finishes while problems
     wait (``waiting``), or all have finished."""
-    TRACES["plan_batch"] += 1
     one = plan_step(spec, st)
 
     def step(s):
@@ -61,19 +62,31 @@ def _plans(spec: Spec, st: PlannerSettings, states: PlannerState, pvec, waiting,
     return jax.lax.while_loop(cond, jax.vmap(step), states)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=3)
+def _plans(spec: Spec, st: PlannerSettings, mesh, states: PlannerState, pvec, waiting, observer) -> PlannerState:
+    """``_loop`` over all slots (``mesh`` None), or on each device over its own slots (``shard_map``: every
+    device loops on its own, with no traffic between devices, and runs the program one device runs)."""
+    TRACES["plan_batch"] += 1
+    if mesh is None:
+        return _loop(spec, st, states, pvec, waiting, observer)
+    P = jax.sharding.PartitionSpec
+    local = jax.shard_map(lambda s, p, w, o: _loop(spec, st, s, p, w, o), mesh=mesh,
+                          in_specs=(P(AXIS), P(), P(), P()), out_specs=P(AXIS), check_vma=False)
+    return local(states, pvec, waiting, observer)
+
+
 @functools.partial(jax.jit, donate_argnums=0)
 def _put(states: PlannerState, i, s: PlannerState) -> PlannerState:
     """``states`` with slot ``i`` holding ``s``."""
     return jax.tree.map(lambda a, b: a.at[i].set(b), states, s)
 
 
-def _sharding(S: int):
-    """The slot axis over every local device (None for one device or a count that does not divide S)."""
+def _mesh(S: int):
+    """A 1-D mesh of the local devices for S slots (None for one device or a count that does not divide S)."""
     devices = jax.local_devices()
     if len(devices) < 2 or S % len(devices):
         return None
-    mesh = jax.sharding.Mesh(np.array(devices), ("plans",))
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("plans"))
+    return jax.sharding.Mesh(np.array(devices), (AXIS,))
 
 
 def run_batch(observer, spec: Spec, states: list[PlannerState], st: PlannerSettings, max_slots: int | None = None,
@@ -91,12 +104,12 @@ def run_batch(observer, spec: Spec, states: list[PlannerState], st: PlannerSetti
     first = list(states[:S]) + [idle] * (S - min(n, S))
     slot_of = list(range(min(n, S))) + [-1] * (S - min(n, S))
     batch = jax.tree.map(lambda *a: jnp.stack(a), *first)
-    sharding = _sharding(S) if shard else None
-    if sharding is not None:
-        batch = jax.device_put(batch, sharding)
+    mesh = _mesh(S) if shard else None
+    if mesh is not None:
+        batch = jax.device_put(batch, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS)))
     nxt, out = S, [None] * n
     while True:
-        batch = _plans(spec, cst, batch, pvec, jnp.bool_(nxt < n), obs)
+        batch = _plans(spec, cst, mesh, batch, pvec, jnp.bool_(nxt < n), obs)
         status = np.asarray(jax.device_get(batch.status))
         done = [i for i in range(S) if slot_of[i] >= 0 and status[i] != Status.RUNNING]
         for i in done:

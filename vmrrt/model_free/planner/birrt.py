@@ -46,7 +46,7 @@ from vmrrt.model_free.memory import Memory
 from vmrrt.model_free.planner import batch, loop
 from vmrrt.model_free.planner.plan import Plan
 from vmrrt.model_free.planner.settings import PlannerSettings
-from vmrrt.model_free.planner.finish import finish_paths
+from vmrrt.model_free.planner.finish import FINISH_CHUNK, finish_paths
 from vmrrt.model_free.planner.state import Stat, Status, reason_name
 from vmrrt.types import Spec
 
@@ -147,7 +147,7 @@ def plan_batch_with(observer, spec: Spec, problems, *, settings: PlannerSettings
     finals, times = batch.run_batch(observer, spec, states, st, max_slots=max_slots, shard=shard)
     per = {n: times[n] / len(problems) for n in ("compile_s", "device_s")}
     results = [dict(_result(f, st, dict(per, explore_s=0.0)), mode="device") for f in finals]
-    finished = _finish_all(spec, st, results, n_slots=times["slots"])
+    finished = _finish_all(spec, st, results, chunk=FINISH_CHUNK)
     plans = [_finish(spec, st, r, f, seed=pr["seed"], scene=pr.get("scene", "")) for r, f, pr in zip(results, finished, problems)]
     total = time.perf_counter() - t0
     compile_s = min(compile_seconds() - c0, total)
@@ -167,10 +167,10 @@ def _key(seed) -> jax.Array:
     return jax.random.fold_in(jax.random.key(int(seed)), 1)
 
 
-def _finish_all(spec: Spec, st: PlannerSettings, results: list[dict], n_slots: int = 1) -> list[dict]:
-    """The solved results' paths shortcut and smoothed in one batched call (``finish_paths``)."""
+def _finish_all(spec: Spec, st: PlannerSettings, results: list[dict], chunk: int = 1) -> list[dict]:
+    """The solved results' paths shortcut and smoothed in batched calls of ``chunk`` paths (``finish_paths``)."""
     solved = [r for r in results if r["path"] is not None]
-    done = iter(finish_paths(spec, st, [r["path"][:3] for r in solved], n_slots=n_slots))
+    done = iter(finish_paths(spec, st, [r["path"][:3] for r in solved], chunk=chunk))
     return [next(done) if r["path"] is not None else None for r in results]
 
 

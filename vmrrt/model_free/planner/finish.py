@@ -1,8 +1,8 @@
 """A connected path made short and smooth on the device: shortcut, optax smoothing, the final check.
 
-One jitted call finishes the solved paths of a whole batch (``vmap`` over paths), padded to a
-few fixed shapes: ``Kb`` waypoint slots (a power of two, at least ``MIN_SLOTS``) and ``n`` paths
-(a power of two). For each path:
+One jitted call finishes ``chunk`` paths at once (``vmap`` over paths; a batch of plans uses
+``FINISH_CHUNK``), padded to a few fixed shapes: ``Kb`` waypoint slots (a power of two, at least
+``MIN_SLOTS``). For each path:
 
 1. **shortcut**: every edge ``(i, j)`` with ``0 < j - i <= WINDOW`` and, beyond the path's own
    edges, at most ``shortcut_max`` long in joint space (the edge check predicts readings with the
@@ -12,7 +12,7 @@ few fixed shapes: ``Kb`` waypoint slots (a power of two, at least ``MIN_SLOTS``)
    the result is re-checked at ``L`` points and kept only when every edge passes and the path got
    shorter, so no margin of a returned path is ever below the safety margin.
 
-Shapes: ``n`` paths, ``Kb`` waypoint slots (a path of K waypoints repeats its last one), ``W``
+Shapes: ``chunk`` paths, ``Kb`` waypoint slots (a path of K waypoints repeats its last one), ``W``
 the shortcut window.
 """
 
@@ -32,6 +32,7 @@ from vmrrt.types import Spec
 
 WINDOW = 8  # shortcut edges reach at most this many waypoints ahead
 MIN_SLOTS = 32  # fewest waypoint slots of the compiled call (raw paths have 15-30 waypoints)
+FINISH_CHUNK = 8  # paths per call when a batch of plans is finished
 
 
 def slots(K: int) -> int:
@@ -124,14 +125,15 @@ def _finish(spec: Spec, static: tuple, q, y, J, K, w):
 
 
 def finish_paths(spec: Spec, st: PlannerSettings, paths: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
-                 n_slots: int = 1) -> list[dict]:
+                 chunk: int = 1) -> list[dict]:
     """The returned form of connected paths (each edge already passed its re-check at ``L``).
 
     Args:
-      spec:    scene spec
-      st:      settings (``shortcut``, ``shortcut_max``, ``smooth*``, margins, ``L``)
-      paths:   per path ``(q (K, nq), y (K, ny), J (K, ny, nq))``, path-consistent Jacobians
-      n_slots: paths per compiled call at least (a batch passes its slot count, so one shape serves it)
+      spec:   scene spec
+      st:     settings (``shortcut``, ``shortcut_max``, ``smooth*``, margins, ``L``)
+      paths:  per path ``(q (K, nq), y (K, ny), J (K, ny, nq))``, path-consistent Jacobians
+      chunk:  paths per compiled call (the last call padded): a path's result depends on its
+              waypoint slots and this count only, not on the other paths of its call
 
     Returns:
       per path a dict: ``q`` (K', nq), ``y`` (K', ny), ``J`` (K', ny, nq), ``fov_margin`` and
@@ -141,27 +143,29 @@ def finish_paths(spec: Spec, st: PlannerSettings, paths: list[tuple[np.ndarray, 
       RuntimeError: a returned edge that fails its own check (never expected: the shortcut keeps only
         edges that pass, smoothing only results that pass).
     """
-    if not paths:
-        return []
-    Kb = slots(max(len(p[0]) for p in paths))
-    n = max(1 << (len(paths) - 1).bit_length(), 1 << (max(n_slots, 1) - 1).bit_length())
-    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], Kb - len(a), 0)])  # noqa: E731
-    rows = [tuple(pad(np.asarray(a, np.float32)) for a in p) for p in paths]
-    rows += [rows[0]] * (n - len(rows))
-    q, y, J = (np.stack([r[i] for r in rows]) for i in range(3))
-    K = np.array([len(p[0]) for p in paths] + [len(paths[0][0])] * (n - len(paths)), np.int32)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
     w = np.array([st.margin_px, st.margin_rad, st.min_singular, st.shortcut_max, st.smooth_radius, st.smooth_lr,
                   st.smooth_buffer, st.smooth_weight], np.float32)
-    out = jax.device_get(_finish(spec, (st.L, st.smooth_steps, st.shortcut, st.smooth), q, y, J, K, w))
     result = []
-    for i in range(len(paths)):
-        k = int(out[3][i])
-        valid = out[6][i][: k - 1]
-        if not np.all(valid):
-            raise RuntimeError(f"path {i}: a finished edge fails its own check (edges {np.nonzero(~valid)[0].tolist()})")
-        result.append(dict(q=out[0][i][:k], y=out[1][i][:k], J=out[2][i][:k], fov_margin=out[4][i][: k - 1],
-                           occlusion_margin=out[5][i][: k - 1], smoothed=bool(out[7][i])))
+    for c in range(0, len(paths), chunk):
+        part = paths[c:c + chunk]
+        Kb = slots(max(len(p[0]) for p in part))
+        pad = lambda a: np.concatenate([a, np.repeat(a[-1:], Kb - len(a), 0)])  # noqa: E731
+        rows = [tuple(pad(np.asarray(a, np.float32)) for a in p) for p in part]
+        rows += [rows[0]] * (chunk - len(rows))
+        q, y, J = (np.stack([r[i] for r in rows]) for i in range(3))
+        K = np.array([len(p[0]) for p in part] + [len(part[0][0])] * (chunk - len(part)), np.int32)
+        out = jax.device_get(_finish(spec, (st.L, st.smooth_steps, st.shortcut, st.smooth), q, y, J, K, w))
+        for i in range(len(part)):
+            k = int(out[3][i])
+            valid = out[6][i][: k - 1]
+            if not np.all(valid):
+                raise RuntimeError(f"path {c + i}: a finished edge fails its own check "
+                                   f"(edges {np.nonzero(~valid)[0].tolist()})")
+            result.append(dict(q=out[0][i][:k], y=out[1][i][:k], J=out[2][i][:k], fov_margin=out[4][i][: k - 1],
+                               occlusion_margin=out[5][i][: k - 1], smoothed=bool(out[7][i])))
     return result
 
 
-__all__ = ["finish_paths", "shortcut_one", "slots", "WINDOW", "MIN_SLOTS"]
+__all__ = ["finish_paths", "shortcut_one", "slots", "WINDOW", "MIN_SLOTS", "FINISH_CHUNK"]
