@@ -1,5 +1,6 @@
 """The vmrrt command: one-line errors and exit status 2 for bad input; scene checking."""
 
+import json
 import subprocess
 import sys
 import types
@@ -32,6 +33,9 @@ def vmrrt(capsys):
     (("plan", "/no/such/file.xml"), "does not exist"),
     (("frobnicate",), "invalid choice"),
     (("run", FLAGSHIP, "--direct", "--plan", "p.npz"), "do not give --plan"),
+    (("plan", FLAGSHIP, "--seeds", "5-2"), "--seeds: must be a range A-B with 0 <= A <= B"),
+    (("plan", FLAGSHIP, "--seeds", "a-b"), "--seeds: must be a seed range A-B"),
+    (("plan", FLAGSHIP, "--seeds", "0-3", "--out", "p.npz"), "--out saves one plan"),
 ])
 def test_bad_input_is_one_line_and_exit_2(vmrrt, args, message):
     r = vmrrt(*args)
@@ -51,3 +55,14 @@ def test_installed_command_fails_without_traceback():
     r = subprocess.run([sys.executable, "-m", "vmrrt", "scene", "/no/such/file.xml"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and r.stderr.strip().startswith("vmrrt: error:") and "Traceback" not in r.stderr
+
+
+def test_plan_seeds_plans_one_batch_and_writes_a_json_array(vmrrt, tmp_path):
+    out = tmp_path / "plans.json"
+    r = vmrrt("plan", FLAGSHIP, "--seeds", "0-7", "--outliers", "0.2", "--noise", "0.5", "--json", str(out))
+    assert r.returncode in (0, None), r.stderr
+    assert "/8 solved in" in r.stdout
+    plans = json.loads(out.read_text())
+    assert [p["seed"] for p in plans] == list(range(8)) and all(p["mode"] == "device" for p in plans)
+    assert sum(p["solved"] for p in plans) >= 7, [p["failure_reason"] for p in plans]
+    assert len({p["batch_time_s"] for p in plans}) == 1

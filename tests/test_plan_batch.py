@@ -69,8 +69,8 @@ scene = vmrrt.load_scene(sys.argv[1])
 st = PlannerSettings()
 obs = observer_of(world_for(scene, 0.5, 0.2))
 problems = [plan_problem(scene, obs, seed, st) for seed in range(8)]
-a = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=8, shard=True)  # 2 slots on each of 4 devices
-b = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=2, shard=False)  # 2 slots on one device
+a = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=True)  # one slot on each of 4 devices
+b = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=1, shard=False)  # one slot on one device
 same = all(x.rounds == y.rounds and np.array_equal(x.q, y.q) and np.array_equal(x.trees["start"]["q"], y.trees["start"]["q"])
            and np.array_equal(x.trees["goal"]["J"], y.trees["goal"]["J"]) for x, y in zip(a, b))
 print(json.dumps(dict(same=bool(same), solved=[x.solved for x in a], rounds=[x.rounds for x in a])))

@@ -7,8 +7,8 @@ problems wait, or until every slot has finished; the host then swaps the finishe
 for the waiting problems' initial states and calls again. So a batch costs about the rounds of
 its plans divided by ``S``, not ``S`` times its slowest plan. The slot axis is sharded over the
 local devices (a 1-D mesh) when there are several and they divide ``S``: under ``shard_map`` each
-device loops over its own ``S / devices`` slots, so it runs the program that one device runs with
-that many slots, and the plans are the same (``tests/test_plan_batch.py``).
+device loops over its own ``S / devices`` slots, the program that one device (a mesh of one) runs
+with that many slots.
 
 Shapes: ``S`` slots; every ``PlannerState`` leaf gets a leading slot axis.
 """
@@ -64,11 +64,9 @@ def _loop(spec: Spec, st: PlannerSettings, states: PlannerState, pvec, waiting, 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=3)
 def _plans(spec: Spec, st: PlannerSettings, mesh, states: PlannerState, pvec, waiting, observer) -> PlannerState:
-    """``_loop`` over all slots (``mesh`` None), or on each device over its own slots (``shard_map``: every
-    device loops on its own, with no traffic between devices, and runs the program one device runs)."""
+    """``_loop`` on each device of ``mesh`` over its own slots (``shard_map``: every device loops on its own,
+    with no traffic between devices; one device is a mesh of one, so it runs the same program)."""
     TRACES["plan_batch"] += 1
-    if mesh is None:
-        return _loop(spec, st, states, pvec, waiting, observer)
     P = jax.sharding.PartitionSpec
     local = jax.shard_map(lambda s, p, w, o: _loop(spec, st, s, p, w, o), mesh=mesh,
                           in_specs=(P(AXIS), P(), P(), P()), out_specs=P(AXIS), check_vma=False)
@@ -81,11 +79,11 @@ def _put(states: PlannerState, i, s: PlannerState) -> PlannerState:
     return jax.tree.map(lambda a, b: a.at[i].set(b), states, s)
 
 
-def _mesh(S: int):
-    """A 1-D mesh of the local devices for S slots (None for one device or a count that does not divide S)."""
+def _mesh(S: int, shard: bool):
+    """A 1-D mesh for S slots: every local device when ``shard`` and their count divides S, else the first."""
     devices = jax.local_devices()
-    if len(devices) < 2 or S % len(devices):
-        return None
+    if not shard or S % len(devices):
+        devices = devices[:1]
     return jax.sharding.Mesh(np.array(devices), (AXIS,))
 
 
@@ -104,9 +102,8 @@ def run_batch(observer, spec: Spec, states: list[PlannerState], st: PlannerSetti
     first = list(states[:S]) + [idle] * (S - min(n, S))
     slot_of = list(range(min(n, S))) + [-1] * (S - min(n, S))
     batch = jax.tree.map(lambda *a: jnp.stack(a), *first)
-    mesh = _mesh(S) if shard else None
-    if mesh is not None:
-        batch = jax.device_put(batch, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS)))
+    mesh = _mesh(S, shard)
+    batch = jax.device_put(batch, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS)))
     nxt, out = S, [None] * n
     while True:
         batch = _plans(spec, cst, mesh, batch, pvec, jnp.bool_(nxt < n), obs)

@@ -106,7 +106,8 @@ class Plan:
             min_fov_margin_px=num(self.min_fov_margin_px), min_occlusion_margin_px=num(self.min_occlusion_margin_px),
             measurements=int(self.measurements), outliers_detected=int(self.outliers_detected),
             exploratory_motions=int(self.exploratory_motions),
-            failure_reason=None if self.solved else self.failure_reason, mode=self.mode,
+            failure_reason=None if self.solved else self.failure_reason, mode=self.mode, rounds=int(self.rounds),
+            samples=int(self.samples), batch_time_s=float(self.batch_time_s),
         )
 
     def summary(self) -> str:
