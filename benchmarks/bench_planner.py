@@ -32,8 +32,8 @@ import jax
 import numpy as np
 
 import vmrrt
-from vmrrt.app.simulate import observer_of, plan_problem
-from vmrrt.app.worlds import world_for
+from vmrrt.app.simulate import plan_problem
+from vmrrt.app.worlds import observer_of, world_for
 from vmrrt.model_free.planner import PlannerSettings, plan_batch_with, plan_with
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

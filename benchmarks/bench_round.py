@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import vmrrt
-from vmrrt.app.simulate import observer_of, plan_problem
-from vmrrt.app.worlds import world_for
+from vmrrt.app.simulate import plan_problem
+from vmrrt.app.worlds import observer_of, world_for
 from vmrrt.model_free.planner import PlannerSettings, Status, loop
 from vmrrt.model_free.planner.proposals import param_vector
 from vmrrt.model_free.planner.rounds import explore_rows

@@ -6,7 +6,8 @@
      Boxes and capsules only: mjx.ray has no cylinder intersector.
      Viewable on its own; scenes include it at top level with <include file="wam.xml"/>.
      Classes: `arm` geoms collide only with `env` geoms (contacts grade paths); `marker` spheres
-     (group 3) mark feature points for rendering and are excluded from rays and contacts. -->
+     (group 3) mark feature points for the rendered camera's tracker (material `track_<i>` for point i:
+     target points 0-3, then obstacle corners) and are excluded from rays and contacts. -->
 <mujoco model="wam">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.002"/>
@@ -26,7 +27,14 @@
     <material name="arm_dark" rgba="0.25 0.25 0.28 1"/>
     <material name="target_mat" rgba="0.95 0.95 0.95 1"/>
     <material name="obstacle_mat" rgba="0.75 0.2 0.15 1"/>
-    <material name="marker_mat" rgba="0.1 0.3 1 1"/>
+    <material name="track_0" rgba="0.550 0.367 0.000 1" emission="0.6" specular="0" shininess="0"/>
+    <material name="track_1" rgba="0.367 0.550 0.000 1" emission="0.6" specular="0" shininess="0"/>
+    <material name="track_2" rgba="0.000 0.550 0.000 1" emission="0.6" specular="0" shininess="0"/>
+    <material name="track_3" rgba="0.000 0.550 0.367 1" emission="0.6" specular="0" shininess="0"/>
+    <material name="track_4" rgba="0.000 0.367 0.550 1" emission="0.6" specular="0" shininess="0"/>
+    <material name="track_6" rgba="0.000 0.000 0.550 1" emission="0.6" specular="0" shininess="0"/>
+    <material name="track_8" rgba="0.367 0.000 0.550 1" emission="0.6" specular="0" shininess="0"/>
+    <material name="track_10" rgba="0.550 0.000 0.367 1" emission="0.6" specular="0" shininess="0"/>
     <material name="floor_mat" rgba="0.55 0.6 0.55 1"/>
   </asset>
   <worldbody>

@@ -7,13 +7,13 @@
     <body name="target" pos="1.55000 0.00000 0.62000" quat="1.000000 0.000000 0.000000 0.000000">
       <geom name="target_plate" type="box" size="0.005 0.14 0.11" material="target_mat" class="env"/>
       <site name="target_0" pos="-0.005 0.08 0.06"/>
-      <geom class="marker" pos="-0.005 0.08 0.06" material="marker_mat"/>
+      <geom class="marker" pos="-0.005 0.08 0.06" material="track_0"/>
       <site name="target_1" pos="-0.005 -0.09 0.07"/>
-      <geom class="marker" pos="-0.005 -0.09 0.07" material="marker_mat"/>
+      <geom class="marker" pos="-0.005 -0.09 0.07" material="track_1"/>
       <site name="target_2" pos="-0.005 -0.07 -0.06"/>
-      <geom class="marker" pos="-0.005 -0.07 -0.06" material="marker_mat"/>
+      <geom class="marker" pos="-0.005 -0.07 -0.06" material="track_2"/>
       <site name="target_3" pos="-0.005 0.06 -0.08"/>
-      <geom class="marker" pos="-0.005 0.06 -0.08" material="marker_mat"/>
+      <geom class="marker" pos="-0.005 0.06 -0.08" material="track_3"/>
     </body>
   </worldbody>
   <keyframe>

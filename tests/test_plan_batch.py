@@ -61,8 +61,8 @@ import json, sys
 import jax
 import numpy as np
 import vmrrt
-from vmrrt.app.simulate import observer_of, plan_problem
-from vmrrt.app.worlds import world_for
+from vmrrt.app.simulate import plan_problem
+from vmrrt.app.worlds import observer_of, world_for
 from vmrrt.model_free.planner import PlannerSettings, plan_batch_with
 assert jax.local_device_count() == 4, jax.devices()
 scene = vmrrt.load_scene(sys.argv[1])

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import vmrrt
-from vmrrt.app.simulate import observer_of
+from vmrrt.app.worlds import observer_of
 from vmrrt.model_free.compile_clock import TRACES, compile_count
 from vmrrt.model_free.memory import Memory
 from vmrrt.model_free.planner import Plan, PlannerSettings, define, loop, plan_with

@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 
 import vmrrt
-from vmrrt.app.simulate import observer_of
-from vmrrt.app.worlds import world_for
+from vmrrt.app.worlds import observer_of, world_for
 from vmrrt.model_free.planner import PlannerSettings, define, plan_with
 from vmrrt.model_free.planner.loop import traceable
 

@@ -67,6 +67,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("scene")
     p = sub.add_parser("plan", help="plan a path in the visual-motor space")
     _common(p)
+    _camera(p)
     p.add_argument("--estimator", choices=("huber", "tukey", "ls"), default="tukey")
     p.add_argument("--margin", type=_nonnegative, default=None, help="safety margin in pixels")
     p.add_argument("--out", metavar="PLAN.npz", help="save the plan")
@@ -74,10 +75,16 @@ def _parser() -> argparse.ArgumentParser:
                    help="plan seeds A..B (inclusive) in one batch; --json writes a JSON array of the plans")
     r = sub.add_parser("run", help="plan (or load, or skip) and execute with uncalibrated visual servoing")
     _common(r)
+    _camera(r)
     r.add_argument("--rollouts", type=_positive_int, default=1)
     r.add_argument("--direct", action="store_true", help="servo straight to the goal image, no plan")
     r.add_argument("--plan", metavar="PLAN.npz", help="execute a saved plan")
     return parser
+
+
+def _camera(p) -> None:
+    p.add_argument("--camera", choices=("simulated", "rendered"), default="simulated",
+                   help="simulated readings (projection, noise, outliers) or rendered images with a marker tracker")
 
 
 def _emit(obj: dict | list, path: str | None) -> None:
@@ -114,7 +121,7 @@ def _cmd_plan(args) -> None:
         _emit([p.as_dict() for p in plans], args.json)
         return
     plan = vmrrt.plan(args.scene, seed=args.seed, outlier_ratio=args.outliers, noise_px=args.noise,
-                      estimator=args.estimator, **kw)
+                      estimator=args.estimator, camera=args.camera, **kw)
     d = plan.as_dict()
     status = "solved" if d["solved"] else f"not solved ({d['failure_reason']})"
     print(f"{status} in {d['plan_time_s']:.2f} s: {d['waypoints']} waypoints, {d['measurements']} measurements, "
@@ -131,7 +138,7 @@ def _cmd_run(args) -> None:
         raise ValueError("--direct servos without a plan: do not give --plan with it")
     plan = vmrrt.Plan.load(args.plan) if args.plan else None
     result = vmrrt.run(args.scene, seed=args.seed, outlier_ratio=args.outliers, noise_px=args.noise,
-                       rollouts=args.rollouts, direct=args.direct, plan=plan)
+                       rollouts=args.rollouts, direct=args.direct, plan=plan, camera=args.camera)
     d = result.as_dict()
     if not d["executed"]:
         print(f"nothing executed: the plan is not solved ({d['failure_reason']})")

@@ -27,10 +27,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from vmrrt.app import simulate
-from vmrrt.app.worlds import LRU, resolve_scene, world_for
+from vmrrt.app.worlds import LRU, observer_for, resolve_scene, world_for
 from vmrrt.model_free.compile_clock import TRACES
 from vmrrt.model_free.planner import Plan
 from vmrrt.model_free.servo import Rollout, ServoSettings, direct_start, make_rollout, pad_plan
+from vmrrt.model_free.servo_host import host_rollout
 from vmrrt.world.camera import World, scene_key
 from vmrrt.world.grade import Grades, Outcome, grade
 from vmrrt.world.scene import Scene
@@ -179,7 +180,8 @@ def rollout_keys(seed: int, rollouts: int) -> jax.Array:
 
 def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0.0, rollouts: int = 1,
         direct: bool = False, plan=None, horizon: int = DEFAULT_HORIZON, settings: ServoSettings | None = None,
-        estimator: str | None = None, margin_px: float | None = None, planner_settings=None) -> RunResult:
+        estimator: str | None = None, margin_px: float | None = None, planner_settings=None,
+        camera: str = "simulated") -> RunResult:
     """Plans (or loads ``plan``, or skips with ``direct``), executes ``rollouts`` UVS rollouts, grades them.
 
     Args:
@@ -193,6 +195,9 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
       horizon:          control steps per rollout T
       settings:         ``ServoSettings``; default gains with the camera's ``noise_px`` as its noise level
       estimator, margin_px, planner_settings: passed to ``vmrrt.plan`` when planning
+      camera:           "simulated" (the world's measurement model; rollouts batched in one jitted call)
+                        or "rendered" (MuJoCo renders every frame, a tracker finds the markers; the
+                        servo is stepped from Python, one rollout after the other; no noise or outliers)
 
     Returns:
       ``RunResult``; ``as_dict()`` gives the JSON object of ``vmrrt run``.
@@ -208,13 +213,14 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
         raise ValueError("direct=True runs the baseline without a plan; do not pass plan as well")
     sc = resolve_scene(scene)
     world = world_for(sc, noise_px, outlier_ratio)  # validates noise and outliers
+    rendered = observer_for(sc, camera, noise_px, outlier_ratio) if camera != "simulated" else None
     settings = ServoSettings(noise_px=float(noise_px)) if settings is None else settings
     spec, R = sc.spec, int(rollouts)
     keys = rollout_keys(int(seed), R)
     q0 = jnp.tile(jnp.asarray(sc.start_q, jnp.float32), (R, 1))
 
     if direct:
-        ps, pJ = direct_inputs(world, keys)
+        ps, pJ = direct_inputs(world, keys) if rendered is None else _direct_host(rendered, sc, keys)
         if not (np.all(np.isfinite(np.asarray(ps))) and np.all(np.isfinite(np.asarray(pJ)))):
             bad = np.flatnonzero(~np.isfinite(np.asarray(ps)).all(axis=(1, 2)))
             raise ValueError(f"the direct baseline could not see the whole target at start or goal (rollouts {bad.tolist()[:5]})")
@@ -223,12 +229,15 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
                            path_s=[], min_fov_margin_px=None, min_occlusion_margin_px=None,
                            measurements=DIRECT_REPEATS * (per + 1), outliers_detected=None,
                            exploratory_motions=DIRECT_REPEATS * 2 * spec.nq, failure_reason=None)
-        r = _rollout_fn(world, settings, int(horizon), False)(keys, q0, ps, pJ, jnp.full(R, 2, jnp.int32))
+        if rendered is None:
+            r = _rollout_fn(world, settings, int(horizon), False)(keys, q0, ps, pJ, jnp.full(R, 2, jnp.int32))
+        else:
+            r = _host_rollouts(rendered, spec, settings, int(horizon), keys, q0, ps, pJ, np.full(R, 2), None)
         waypoints_s = np.asarray(ps)
         the_plan = None
     else:
         the_plan = _get_plan(sc, plan, seed=seed, outlier_ratio=outlier_ratio, noise_px=noise_px,
-                             estimator=estimator, margin_px=margin_px, settings=planner_settings)
+                             estimator=estimator, margin_px=margin_px, settings=planner_settings, camera=camera)
         plan_fields = dict(the_plan.as_dict())
         if not bool(the_plan.solved):
             return RunResult(plan_fields, False, the_plan, None, None, None, settings, int(horizon))
@@ -240,11 +249,29 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
         if not np.all(np.isfinite(q_plan)):
             raise ValueError("plan joint waypoints must be finite (NaN in a waypoint's q)")
         pq = q_plan.astype(np.float32)[np.minimum(np.arange(len(s)), K - 1)]  # padded like s and J
-        r = _rollout_fn(world, settings, int(horizon), True)(keys, q0, jnp.asarray(s), jnp.asarray(J), jnp.int32(K),
-                                                             jnp.asarray(pq))
+        if rendered is None:
+            r = _rollout_fn(world, settings, int(horizon), True)(keys, q0, jnp.asarray(s), jnp.asarray(J), jnp.int32(K),
+                                                                 jnp.asarray(pq))
+        else:
+            r = _host_rollouts(rendered, spec, settings, int(horizon), keys, q0, np.broadcast_to(s, (R,) + s.shape),
+                               np.broadcast_to(J, (R,) + J.shape), np.full(R, K), np.broadcast_to(pq, (R,) + pq.shape))
         waypoints_s = np.broadcast_to(s, (R,) + s.shape)
 
     return _graded(world, r, plan_fields, bool(direct), the_plan, waypoints_s, settings, int(horizon))
+
+
+def _direct_host(camera, scene: Scene, keys) -> tuple[np.ndarray, np.ndarray]:
+    """The direct baseline's inputs through a host camera, rollout by rollout: (R, 2, ns), (R, 2, ns, nq)."""
+    out = [direct_start(jax.random.fold_in(k, 1), camera, scene.spec, scene.start_q, scene.goal_q,
+                        delta=DIRECT_DELTA, repeats=DIRECT_REPEATS) for k in keys]
+    return np.stack([np.asarray(a) for a, _ in out]), np.stack([np.asarray(b) for _, b in out])
+
+
+def _host_rollouts(camera, spec, settings, horizon, keys, q0, plan_s, plan_J, n_wp, plan_q) -> Rollout:
+    """R rollouts stepped from Python through a host camera, stacked as the jitted call returns them."""
+    rs = [host_rollout(camera, spec, settings, horizon, keys[i], q0[i], plan_s[i], plan_J[i], int(n_wp[i]),
+                       None if plan_q is None else plan_q[i]) for i in range(len(keys))]
+    return jax.tree.map(lambda *a: np.stack(a), *rs)
 
 
 def _graded(world, r: Rollout, plan_fields, direct, the_plan, waypoints_s, settings, horizon) -> RunResult:

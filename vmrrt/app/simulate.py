@@ -7,33 +7,12 @@ the model-free ``spec`` to the problem definition and to ``plan_with``.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 
-from vmrrt.app.worlds import LRU, resolve_scene, world_for
+from vmrrt.app.worlds import observer_for, observer_of, resolve_scene, world_for
 from vmrrt.model_free.planner.birrt import plan_batch_with, plan_with
 from vmrrt.model_free.planner.plan import Plan
 from vmrrt.model_free.planner.problem import define
 from vmrrt.model_free.planner.settings import PlannerSettings
-
-
-_READINGS = LRU(16)  # one readings function per camera: the compiled plan is keyed on it
-
-
-def observer_of(world) -> jax.tree_util.Partial:
-    """The world's ``observer()`` as a pytree: ``(key, q) -> y`` with the noise and the outlier ratio as bound
-    arrays, so that the compiled plan takes them as values (one compilation serves every world of a scene).
-
-    It measures as ``world.observer()`` does (the camera's traced measurement model)."""
-    cam = world.camera
-
-    def make():
-        def readings(noise_px, outlier_ratio, key, q):
-            return cam._observe(key, jnp.asarray(q, jnp.float32), noise_px, outlier_ratio).y
-
-        return readings
-
-    fn = _READINGS.get(cam, make)
-    return jax.tree_util.Partial(fn, jnp.float32(world.noise_px), jnp.float32(world.outlier_ratio))
 
 
 def _settings(settings, estimator, margin_px) -> PlannerSettings:
@@ -58,7 +37,7 @@ def plan_problem(scene, observer, seed: int, st: PlannerSettings) -> dict:
 
 
 def plan(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0.0, estimator: str | None = None,
-         margin_px: float | None = None, settings: PlannerSettings | None = None) -> Plan:
+         margin_px: float | None = None, settings: PlannerSettings | None = None, camera: str = "simulated") -> Plan:
     """Teach start and goal, explore, and plan on a simulated scene.
 
     Args:
@@ -71,13 +50,15 @@ def plan(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 
       margin_px:     pixel safety margin; None: ``settings.margin_px`` (10 px by default). Given, it
                      replaces ``settings.margin_px``.
       settings:      ``PlannerSettings``
+      camera:        "simulated" (the world's measurement model) or "rendered" (rendered images and a
+                     marker tracker, ``vmrrt.world.rendered``; no noise_px or outlier_ratio then)
 
     Returns:
       ``Plan`` (``Plan.as_dict()`` is the CLI's JSON object).
     """
     sc = resolve_scene(scene)
     st = _settings(settings, estimator, margin_px)
-    observer = observer_of(world_for(sc, noise_px, outlier_ratio))
+    observer = observer_for(sc, camera, noise_px, outlier_ratio)
     pr = plan_problem(sc, observer, seed, st)
     return plan_with(observer, sc.spec, pr.pop("start_y"), pr.pop("goal_s"), pr.pop("memory"), settings=st, **pr)
 
@@ -98,4 +79,4 @@ def plan_batch(scene, *, seeds, outlier_ratio: float = 0.0, noise_px: float = 0.
     return plan_batch_with(observer, sc.spec, [plan_problem(sc, observer, s, st) for s in seeds], settings=st)
 
 
-__all__ = ["plan", "plan_batch", "plan_problem", "observer_of"]
+__all__ = ["plan", "plan_batch", "plan_problem"]

@@ -314,6 +314,14 @@ class World:
 
         return observer
 
+    def camera_observer(self, tracker=None):
+        """A camera that sees pixels: ``(key, q (B, nq)) -> y (B, ny)`` from images rendered by MuJoCo and a
+        marker tracker (``vmrrt.world.rendered.RenderedCamera``; ``tracker`` None: the scene's markers).
+        A host function (numpy), not a JAX one: the planner runs it in host mode."""
+        from vmrrt.world.rendered import RenderedCamera  # OpenCV and the renderer load only when used
+
+        return RenderedCamera(self.scene, tracker)
+
     def contacts(self, q: np.ndarray) -> np.ndarray:
         """Arm-environment contact per configuration, by C MuJoCo collision: (B,) bool."""
         q = np.asarray(q, np.float64)

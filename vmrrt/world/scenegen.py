@@ -144,10 +144,14 @@ def scene_xml(layout: Layout, obstacle_pos, start_q, goal_q, arm_file: str = "wa
     hx, hy, hz = layout.obstacle_half
     quat = (np.cos(layout.target_yaw / 2), 0.0, 0.0, np.sin(layout.target_yaw / 2))
     sites = "\n".join(f'      <site name="target_{i}" pos="-0.005 {y} {z}"/>\n'
-                      f'      <geom class="marker" pos="-0.005 {y} {z}" material="marker_mat"/>'
+                      f'      <geom class="marker" pos="-0.005 {y} {z}" material="track_{i}"/>'
                       for i, (y, z) in enumerate(TARGET_POINTS))
     corners = [(sx * hx, sy * hy, sz * hz) for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)]
-    csites = "\n".join(f'      <site name="obstacle_{i}" pos="{x:.5f} {y:.5f} {z:.5f}"/>' for i, (x, y, z) in enumerate(corners))
+    # the corners facing the camera (x = -half) carry a tracker marker: material track_<point index>
+    csites = "\n".join(f'      <site name="obstacle_{i}" pos="{x:.5f} {y:.5f} {z:.5f}"/>'
+                        + (f'\n      <geom class="marker" pos="{x:.5f} {y:.5f} {z:.5f}" size="0.003" material="track_{len(TARGET_POINTS) + i}"/>'
+                           if x < 0 else "")
+                        for i, (x, y, z) in enumerate(corners))
     fmt = lambda q: " ".join(f"{v:.6f}" for v in q)
     return f"""<mujoco model="wam_variant">
   <include file="{arm_file}"/>
