@@ -1,6 +1,7 @@
 """Slow, obviously correct float64 NumPy reference of the UVS rollout law (vmrrt.model_free.servo).
 
-Plain loops over steps and points, same law, same gates, same Broyden secant. The readings are
+Plain loops over steps and points, same law, same Kalman tracks, same noise estimate and scaled
+gates, same Broyden secant. The readings are
 given (the kernel's recorded ones), so the comparison isolates the law from the camera.
 """
 
@@ -22,11 +23,22 @@ def broyden_update(J, dq, dy, alpha, max_innovation):
     return J
 
 
-def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
-    """Runs the law on given target readings (T, ns): dict(q (T+1, nq), trusted (T, nt), wp (T,), stop, steps).
+def noise_scale(window, min_samples):
+    """MAD scale of |second differences| (any shape, NaN: none): median / (0.6745 sqrt 6), 0 below min_samples."""
+    a = np.asarray(window, np.float64).ravel()
+    a = a[np.isfinite(a)]
+    if len(a) < min_samples:
+        return 0.0
+    return float(np.median(a)) / (0.6744897501960817 * np.sqrt(6.0))
 
-    With joint waypoints ``plan_q`` (K, nq) the step minimises |J dq + gain e|^2_W + beta |dq - gain (q_k - q)|^2,
-    beta = joint_weight^2.
+
+def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
+    """Runs the law on given target readings (T, ns): dict(q (T+1, nq), trusted (T, nt), wp (T,), noise (T,), stop, steps).
+
+    Each target point is a scalar-variance Kalman track predicted by J; a reading is trusted when its
+    innovation is within max(gate_px, gate_sigmas sigma) + growth * age; sigma is the MAD
+    scale of the J-corrected second differences of the last noise_window steps. With joint waypoints
+    ``plan_q`` (K, nq) the step minimises |J dq + gain e|^2_W + beta |dq - gain (q_k - q)|^2, beta = joint_weight^2.
     """
     nt, nq = spec.ntarget, spec.nq
     lo = np.asarray(spec.q_low) + st.joint_margin
@@ -35,42 +47,70 @@ def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
     q = np.asarray(q0, np.float64)
     J = plan_J[0].copy()
     wp = min(1, n_wp - 1)
-    anchor = plan_s[0].reshape(nt, 2).copy()
-    anchor_q = np.tile(q, (nt, 1))
+    x = plan_s[0].reshape(nt, 2).copy()  # tracks at their last update
+    xq = np.tile(q, (nt, 1))
+    P = np.full(nt, st.prior_px**2)
     age = np.zeros(nt, int)
+    streak = np.zeros(nt, int)
+    y1, y2 = x.copy(), x.copy()  # last two readings per point
+    q1, q2 = q.copy(), q.copy()
+    window = np.full((st.noise_window, nt, 2), np.nan)
+    sigma = 0.0
     q_ref, s_ref = q.copy(), plan_s[0].copy()
     short = settled = steps = 0
     stop = 0
-    qs, trs, wps = [q.copy()], [], []
+    qs, trs, wps, noises = [q.copy()], [], [], []
     for t in range(len(readings)):
         y = np.asarray(readings[t], np.float64)
         if stop:
-            qs.append(q.copy()); trs.append(np.zeros(nt, bool)); wps.append(wp)
+            qs.append(q.copy()); trs.append(np.zeros(nt, bool)); wps.append(wp); noises.append(sigma)
             continue
-        s = y[: 2 * nt]
+        s = y[: 2 * nt].reshape(nt, 2)
         trusted = np.zeros(nt, bool)
+        xf = np.zeros((nt, 2))
+        Pn = np.zeros(nt)
         for i in range(nt):
-            pred = anchor[i] + J[2 * i:2 * i + 2] @ (q - anchor_q[i])
-            si = s[2 * i:2 * i + 2]
-            gate = max(st.gate_px, 6 * st.noise_px) + st.gate_growth_px * age[i]
-            trusted[i] = bool(np.all(np.isfinite(si)) and np.hypot(*(si - pred)) <= gate)
+            Ji = J[2 * i:2 * i + 2]
+            move = Ji @ (q - xq[i])
+            pred, Pp = x[i] + move, P[i] + st.model_error**2 * float(move @ move)
+            gate = max(st.gate_px, st.gate_sigmas * sigma) + st.gate_growth_px * age[i]
+            trusted[i] = bool(np.all(np.isfinite(s[i])) and np.hypot(*(s[i] - pred)) <= gate)
+            if trusted[i]:
+                K = Pp / (Pp + sigma**2) if Pp + sigma**2 > 0 else 1.0
+                xf[i], Pn[i] = pred + K * (s[i] - pred), max((1 - K) * Pp, sigma**2 / st.track_memory)
+            else:
+                xf[i], Pn[i] = pred, Pp
+        slot = np.full((nt, 2), np.nan)
+        for i in range(nt):
+            if trusted[i] and streak[i] >= 2:
+                Ji = J[2 * i:2 * i + 2]
+                slot[i] = np.abs(s[i] - 2 * y1[i] + y2[i] - Ji @ (q - 2 * q1 + q2))
+        window[t % st.noise_window] = slot
+        sigma = noise_scale(window, st.noise_min_samples)
+        for i in range(nt):
+            y2[i] = y1[i]
+            if trusted[i]:
+                y1[i] = s[i]
+            streak[i] = streak[i] + 1 if trusted[i] else 0
+        q2, q1 = q1.copy(), q.copy()
         rows = np.repeat(trusted, 2)
-        s_t = np.where(rows, s, np.nan)
+        sf = xf.reshape(-1)
+        s_t = np.where(rows, sf, np.nan)
         if np.linalg.norm(q - q_ref) >= st.secant_step:
             J = broyden_update(J, q - q_ref, s_t - s_ref, st.alpha, st.max_innovation)
             q_ref, s_ref = q.copy(), s_t.copy()
         for i in range(nt):
             if trusted[i]:
-                anchor[i], anchor_q[i], age[i] = s[2 * i:2 * i + 2], q, 0
+                x[i], xq[i], P[i], age[i] = xf[i], q, Pn[i], 0
             else:
                 age[i] += 1
         enough = trusted.sum() >= st.min_points
 
         def err(k):
-            d = [np.hypot(*(s[2 * i:2 * i + 2] - plan_s[k][2 * i:2 * i + 2])) for i in range(nt) if trusted[i]]
+            d = [np.hypot(*(xf[i] - plan_s[k][2 * i:2 * i + 2])) for i in range(nt) if trusted[i]]
             return max(d) if d else 0.0
 
-        if wp < n_wp - 1 and enough and err(wp) <= st.waypoint_tol_px:
+        if wp < n_wp - 1 and enough and err(wp) <= max(st.waypoint_tol_px, st.waypoint_sigmas * sigma):
             J = plan_J[wp].copy()
             wp += 1
         e_max = err(wp)
@@ -78,17 +118,17 @@ def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
             settled += int(trusted.all())
         else:
             settled = 0
-        goal = settled >= st.settle_steps
+        goal = settled >= max(st.settle_steps, (st.goal_sigmas * sigma / st.goal_tol_px) ** 2)
         short = 0 if enough else short + 1
         lost = short >= st.lost_steps
-        trs.append(trusted); wps.append(wp)
+        trs.append(trusted); wps.append(wp); noises.append(sigma)
         if goal or lost:
             stop = 1 if goal else 2
         elif enough:
             W = np.diag(rows.astype(float))
             G = J.T @ W @ J
             mu = st.damping * np.trace(G) / nq + 1e-12
-            e = np.where(rows, s - plan_s[wp], 0.0)
+            e = np.where(rows, sf - plan_s[wp], 0.0)
             b = J.T @ W @ e
             if plan_q is not None:
                 beta = st.joint_weight**2
@@ -101,4 +141,4 @@ def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
             q = np.clip(q + dq, lo, hi)
             steps += 1
         qs.append(q.copy())
-    return dict(q=np.array(qs), trusted=np.array(trs), wp=np.array(wps), stop=stop, steps=steps)
+    return dict(q=np.array(qs), trusted=np.array(trs), wp=np.array(wps), noise=np.array(noises), stop=stop, steps=steps)

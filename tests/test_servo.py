@@ -22,9 +22,13 @@ import reference_servo
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 T_LONG, T_SHORT = 400, 60
 NOISE, OUTLIERS = 0.5, 0.2
-_Q_TOL = 2e-3  # rad; float32 kernel vs float64 reference over 60 closed-loop steps (readings at float32 q)
+_Q_TOL = 4e-3  # rad; float32 kernel vs float64 reference over 60 closed-loop steps (readings at float32 q): 1e-5 over
+               # the first 20 steps, then the Kalman gains (through the noise estimate) grow it; seen: 2.8e-3
 _VMAP_TOL = 5e-3  # rad; batched and single programs differ in float32 rounding (1e-6: XLA vectorises a batch of 30
                   # and a batch of 1 differently), which the closed loop (Broyden, gate) grows over 60 steps; seen: 2.3e-3
+_NOISE_RTOL = 1e-2, 5e-2  # the noise estimate, float32 vs float64, over the first EARLY steps and over all: a median of
+                          # |second differences| whose J (q_t − 2 q_{t−1} + q_{t−2}) term follows q (1e-5 rad apart early: seen 0.75 %, late 2.4 %)
+EARLY = 20
 SEEDS = np.arange(30)
 
 
@@ -39,7 +43,7 @@ def free():
 
 @pytest.fixture(scope="module")
 def settings():
-    return servo.ServoSettings(noise_px=NOISE)
+    return servo.ServoSettings()
 
 
 @pytest.fixture(scope="module")
@@ -73,9 +77,13 @@ def test_rollout_matches_float64_reference(free, settings, short_fn):
         np.testing.assert_allclose(np.asarray(r.trace.q[0]), ref["q"], atol=_Q_TOL)
         np.testing.assert_array_equal(np.asarray(r.trace.trusted[0])[live], ref["trusted"][live])
         np.testing.assert_array_equal(np.asarray(r.trace.wp[0])[live], ref["wp"][live])
+        noise = np.asarray(r.trace.noise[0])
+        np.testing.assert_allclose(noise[:EARLY], ref["noise"][:EARLY], rtol=_NOISE_RTOL[0], atol=1e-6)
+        np.testing.assert_allclose(noise, ref["noise"], rtol=_NOISE_RTOL[1], atol=1e-6)
         assert int(r.stop[0]) == ref["stop"] and int(r.steps[0]) == ref["steps"]
         assert ref["wp"].max() >= 2  # the case switches waypoints
         assert not ref["trusted"].all()  # and rejects outliers
+        assert (ref["noise"] > 0).sum() > T_SHORT // 2  # and measures its noise (so the scaled gates act)
 
 
 def test_joint_term_matches_float64_reference(free, settings, short_fn):

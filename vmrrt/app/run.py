@@ -191,7 +191,7 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
       direct:           run the direct UVS baseline (exploratory motions at the start, straight to s*)
       plan:             a ``Plan``, or the path of a saved plan (``Plan.load``); None plans one
       horizon:          control steps per rollout T
-      settings:         ``ServoSettings``; default gains with the camera's ``noise_px`` as its noise level
+      settings:         ``ServoSettings`` (None: defaults); the servo is never told ``noise_px``, it measures it
       estimator, margin_px, planner_settings: passed to ``vmrrt.plan`` when planning
 
     Returns:
@@ -208,7 +208,7 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
         raise ValueError("direct=True runs the baseline without a plan; do not pass plan as well")
     sc = resolve_scene(scene)
     world = world_for(sc, noise_px, outlier_ratio)  # validates noise and outliers
-    settings = ServoSettings(noise_px=float(noise_px)) if settings is None else settings
+    settings = ServoSettings() if settings is None else settings
     spec, R = sc.spec, int(rollouts)
     keys = rollout_keys(int(seed), R)
     q0 = jnp.tile(jnp.asarray(sc.start_q, jnp.float32), (R, 1))

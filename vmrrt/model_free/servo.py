@@ -1,21 +1,28 @@
 """Uncalibrated visual servoing (UVS) in closed loop: the jitted, batched rollout.
 
 The controller follows image waypoints ``w_1 … w_{n-1}`` (target features, ns each) with
-the uncalibrated law ``Δq = −λ Ĵ⁺ (s − w_k)``. It sees only what the camera delivers
-(``observer(key, q) -> y``) and its own joint readings; it never sees a model or a
-grading field. One control step at ``q_t``:
+the uncalibrated law ``Δq = −λ Ĵ⁺ (ŝ − w_k)``. It sees only what the camera delivers
+(``observer(key, q) -> y``) and its own joint readings; it never sees a model, a grading field or
+the camera's noise level, which it measures (``vmrrt.model_free.track``). One control step at ``q_t``:
 
-1. measure ``y_t``; predict each target point from the last reading it trusted,
-   ``ŝ_i = a_i + Ĵ_i (q_t − q_{a,i})``; trust a delivered reading whose innovation
-   ``‖s_i − ŝ_i‖`` is below ``gate_px + gate_growth_px · age_i`` (``age_i``: steps since the
-   point was last trusted), reject it for this step otherwise (outliers, swaps);
-2. Broyden-update ``Ĵ`` with the secant since the last update once the joints moved at least
-   ``secant_step`` (``vmrrt.model_free.jacobian.broyden``, untrusted points keep their rows);
-3. switch to the next waypoint when the largest trusted per-point error is below
-   ``waypoint_tol_px`` (Ĵ restarts from the plan's estimate at the waypoint reached); stop at
-   the last one after ``settle_steps`` fully trusted steps within ``goal_tol_px``;
-4. with >= ``min_points`` trusted target points, step by the damped pseudo-inverse
-   ``Δq = −λ (ĴᵀWĴ + μI + β I)⁻¹ (ĴᵀW e − β (q_k − q))`` (W: trusted rows), scaled to
+1. measure ``y_t``; predict each target point's track from its last update,
+   ``x̂⁻_i = x_i + Ĵ_i (q_t − q_{a,i})`` with variance ``P⁻_i`` (``track.predict``); trust a delivered
+   reading whose innovation ``‖s_i − x̂⁻_i‖`` is below
+   ``max(gate_px, gate_sigmas σ̂) + gate_growth_px · age_i`` (``age_i``: steps since the
+   point was last trusted), reject it for this step otherwise (outliers, swaps); Kalman-correct the
+   trusted tracks (``track.correct``); ``σ̂`` is the noise measured so far (0 before
+   ``noise_min_samples`` second differences: the gate is then today's ``gate_px``, the track the raw reading);
+2. record the Ĵ-corrected second differences of points trusted three steps in a row into the
+   noise window (``W = noise_window`` steps) and measure ``σ̂`` from it (``track.noise_scale``);
+3. Broyden-update ``Ĵ`` with the filtered secant since the last update once the joints moved at
+   least ``secant_step`` (``vmrrt.model_free.jacobian.broyden``, untrusted points keep their rows);
+4. switch to the next waypoint when the largest trusted per-point track error is below
+   ``max(waypoint_tol_px, waypoint_sigmas σ̂)`` (Ĵ restarts from the plan's estimate at the waypoint
+   reached); stop at the last one after ``max(settle_steps, (goal_sigmas σ̂ / goal_tol_px)²)`` fully
+   trusted steps in a row within ``goal_tol_px``: at 3 px of noise the servo stays at the goal until
+   the mean of its readings there is certain;
+5. with >= ``min_points`` trusted target points, step by the damped pseudo-inverse
+   ``Δq = −λ (ĴᵀWĴ + μI + β I)⁻¹ (ĴᵀW e − β (q_k − q))`` (W: trusted rows, e: track errors), scaled to
    ``‖Δq‖∞ <= max_step`` and clipped into the data-sheet joint limits; with fewer, hold still,
    and after ``lost_steps`` such steps in a row stop as ``LOST``. ``q`` is never NaN.
 
@@ -33,11 +40,11 @@ A rollout is written for one robot (``rollout``) and batched with ``jax.vmap``; 
 different lengths are padded to a common ``Kmax`` (``pad_plan``). The jitted entry point is
 ``make_rollout(observer, spec, settings, horizon)``; it compiles once per batch size and plan length.
 
-Shapes: ``T`` control steps, ``Kmax`` padded waypoints, ``nt`` target points, ``ns = 2 nt``.
+Shapes: ``T`` control steps, ``Kmax`` padded waypoints, ``nt`` target points, ``ns = 2 nt``, ``W`` noise window.
 
 References:
   M. Jägersand, O. Fuentes, R. Nelson, ICRA 1997; K. Hosoda, M. Asada, IROS 1994 (Broyden UVS);
-  F. Chaumette, S. Hutchinson, IEEE RAM 2006 (the servo law).
+  F. Chaumette, S. Hutchinson, IEEE RAM 2006 (the servo law); R. E. Kalman, 1960 (the tracks).
 """
 
 from __future__ import annotations
@@ -53,6 +60,7 @@ from vmrrt.model_free.compile_clock import TRACES
 from vmrrt.model_free.jacobian import BroydenState, broyden
 from vmrrt.model_free.explore import explore
 from vmrrt.model_free.linalg import cholesky_solve
+from vmrrt.model_free import track
 from vmrrt.model_free.teach import median_observer, teach_median
 from vmrrt.types import Observer, Spec
 
@@ -79,13 +87,22 @@ class ServoSettings:
       gain:            λ, fraction of the image error removed per step (error ∝ (1 − λ)^t)
       max_step:        largest joint motion per step, ∞-norm, rad
       damping:         μ of the damped pseudo-inverse, relative to trace(ĴᵀWĴ)/nq
-      waypoint_tol_px: largest per-point error at which an intermediate waypoint counts as reached
-      goal_tol_px:     largest per-point error at which the last waypoint counts as reached
+      waypoint_tol_px: largest per-point track error at which an intermediate waypoint counts as reached
+                       (the floor: ``waypoint_sigmas σ̂`` where larger)
+      goal_tol_px:     largest per-point track error at which the last waypoint counts as reached
       settle_steps:    fully trusted steps within ``goal_tol_px`` in a row before GOAL (servoing on
                        meanwhile: one noisy reading below the tolerance is not a stop)
-      gate_px:         innovation gate of a reading trusted at the previous step, px
+      gate_px:         innovation gate of a track updated at the previous step, px (the floor)
+      gate_sigmas:     ... and at least this many times the measured noise σ̂
       gate_growth_px:  gate growth per step the point was not trusted, px
-      noise_px:        the camera's pixel noise (data sheet); the gate is at least 6 σ
+      waypoint_sigmas: intermediate waypoint tolerance in units of σ̂
+      goal_sigmas:     GOAL needs at least ``(goal_sigmas σ̂ / goal_tol_px)²`` settled steps (their mean is certain)
+      track_memory:    a track averages at most about this many readings (variance floor σ̂² / track_memory)
+      model_error:     κ: the tracks' process noise is κ times their predicted motion ‖Ĵ_i Δq‖ (1: Ĵ may be
+                       wrong by its own size, so a moving track follows its readings and a resting one averages)
+      prior_px:        standard deviation of the start features (the plan's first waypoint), px
+      noise_window:    W, steps of second differences the noise is measured over (static)
+      noise_min_samples: second differences (coordinates) needed before σ̂ is used
       min_points:      trusted target points needed to move (3: the image error has full rank)
       lost_steps:      steps in a row with fewer than ``min_points`` before the rollout is LOST
       secant_step:     joint motion ‖Δq‖ (rad) between two Broyden updates (longer secants, less noise)
@@ -99,11 +116,18 @@ class ServoSettings:
     max_step: float = 0.03
     damping: float = 1e-6
     waypoint_tol_px: float = 6.0
-    goal_tol_px: float = 1.5
+    goal_tol_px: float = 1.0
     settle_steps: int = 3
     gate_px: float = 8.0
+    gate_sigmas: float = 6.0
     gate_growth_px: float = 2.0
-    noise_px: float = 0.0
+    waypoint_sigmas: float = 2.0
+    goal_sigmas: float = 3.0
+    model_error: float = 1.0
+    track_memory: float = 8.0
+    prior_px: float = 2.0
+    noise_window: int = 32
+    noise_min_samples: int = 16
     min_points: int = 3
     lost_steps: int = 10
     secant_step: float = 0.02
@@ -118,8 +142,13 @@ class ServoSettings:
         for name in ("max_step", "waypoint_tol_px", "goal_tol_px", "gate_px", "secant_step"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"servo setting {name} must be > 0, got {getattr(self, name)}")
-        if not self.joint_weight >= 0:
-            raise ValueError(f"servo setting joint_weight must be >= 0, got {self.joint_weight}")
+        if not self.track_memory >= 1:
+            raise ValueError(f"servo setting track_memory must be >= 1, got {self.track_memory}")
+        for name in ("joint_weight", "gate_sigmas", "waypoint_sigmas", "goal_sigmas", "model_error", "prior_px"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"servo setting {name} must be >= 0, got {getattr(self, name)}")
+        if self.noise_window < 1 or self.noise_min_samples < 1:
+            raise ValueError(f"noise_window and noise_min_samples must be >= 1, got {self.noise_window}, {self.noise_min_samples}")
         if self.lost_steps < 1 or self.min_points < 1 or self.settle_steps < 1:
             raise ValueError(f"lost_steps and min_points must be >= 1, got {self.lost_steps}, {self.min_points}")
 
@@ -136,9 +165,16 @@ class ServoState:
       q:        joint angles                                      (nq,)
       jac:      Broyden state of the target rows of Ĵ              (ns, nq)
       wp:       index of the waypoint servoed to                   ()
-      anchor:   last trusted reading of each target point          (nt, 2)
-      anchor_q: joint angles of that reading                       (nt, nq)
+      anchor:   each target point's track at its last update, px   (nt, 2)
+      anchor_q: joint angles of that update                        (nt, nq)
+      var:      the track's variance per coordinate there, px²     (nt,)
       age:      steps since each point was last trusted            (nt,)
+      last:     the last two readings of each point (t−1, t−2)     (2, nt, 2)
+      last_q:   joint angles at t−1, t−2                           (2, nq)
+      streak:   steps in a row each point was trusted              (nt,)
+      window:   |second differences| of the last W steps, NaN: none (W, nt, 2)
+      noise:    σ̂, the measured pixel noise, px                    ()
+      t:        control steps taken (the window's ring index)      ()
       q_ref:    joint angles of the last Broyden secant end        (nq,)
       s_ref:    trusted readings there, NaN where not              (ns,)
       short:    steps in a row with too few trusted points         ()
@@ -152,7 +188,14 @@ class ServoState:
     wp: jax.Array
     anchor: jax.Array
     anchor_q: jax.Array
+    var: jax.Array
     age: jax.Array
+    last: jax.Array
+    last_q: jax.Array
+    streak: jax.Array
+    window: jax.Array
+    noise: jax.Array
+    t: jax.Array
     q_ref: jax.Array
     s_ref: jax.Array
     short: jax.Array
@@ -174,7 +217,8 @@ class Trace:
       s:       measured target features as delivered                   (T, ns)
       trusted: target points the controller trusted                    (T, nt)
       wp:      waypoint servoed to                                     (T,)
-      error:   largest trusted per-point error to that waypoint, px    (T,)
+      error:   largest trusted per-point track error to that waypoint, px (T,)
+      noise:   σ̂ after step t, px (0: not measured yet)                (T,)
       done:    stopped before step t (frozen, no motion)               (T,)
     """
 
@@ -183,6 +227,7 @@ class Trace:
     trusted: jax.Array
     wp: jax.Array
     error: jax.Array
+    noise: jax.Array
     done: jax.Array
 
 
@@ -197,6 +242,7 @@ class Rollout:
       steps:      motions made                                      ()
       wp:         final waypoint index                              ()
       first_short: first step with fewer than ``min_points`` trusted target points (the target lost), −1 ()
+      noise:      σ̂ at the end, px (0: not measured)                 ()
       trace:      per-step record, or None when not recorded
     """
 
@@ -205,6 +251,7 @@ class Rollout:
     steps: jax.Array
     wp: jax.Array
     first_short: jax.Array
+    noise: jax.Array
     trace: Trace | None
 
 
@@ -247,7 +294,7 @@ def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: Servo
     """One control step of one rollout, given the reading ``y`` (ny,) at ``state.q``; ``plan_q`` (Kmax, nq)
     the joint waypoints (None or NaN rows: image only).
 
-    Returns the next state and the step's record (s, trusted, wp, error, done).
+    Returns the next state and the step's record (s, trusted, wp, error, noise, done).
     """
     st = settings
     nt, nq = spec.ntarget, spec.nq
@@ -258,49 +305,61 @@ def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: Servo
     done = state.stop != Stop.RUNNING
     s = y[: 2 * nt].astype(q.dtype)
     sp = s.reshape(nt, 2)
+    sigma = state.noise
 
-    # 1. innovation gate against the prediction from each point's last trusted reading
+    # 1. innovation gate against each track's prediction, then the Kalman correction
     Jp = J.reshape(nt, 2, nq)
-    pred = state.anchor + jnp.einsum("pcj,pj->pc", Jp, q[None, :] - state.anchor_q)
+    pred, var_pred = track.predict(state.anchor, state.var, state.anchor_q, Jp, q, st.model_error)
     finite = jnp.all(jnp.isfinite(sp), axis=-1)
     innov = jnp.linalg.norm(jnp.where(finite[:, None], sp - pred, 0.0), axis=-1)
-    gate = jnp.maximum(st.gate_px, 6.0 * st.noise_px) + st.gate_growth_px * state.age
+    gate = jnp.maximum(st.gate_px, st.gate_sigmas * sigma) + st.gate_growth_px * state.age
     trusted = finite & (innov <= gate)
+    xf, var = track.correct(pred, var_pred, sp, trusted, sigma**2, st.track_memory)
     rows = jnp.repeat(trusted, 2)
+    sf = xf.reshape(-1)
     s_t = jnp.where(rows, s, jnp.nan)
 
-    # 2. Broyden update over the secant since the last update
+    # 2. the noise: second differences of points trusted three steps in a row
+    d2 = track.second_difference(sp, state.last[0], state.last[1], Jp, q, state.last_q[0], state.last_q[1])
+    three = trusted & (state.streak >= 2)
+    window = state.window.at[state.t % st.noise_window].set(jnp.where(three[:, None], jnp.abs(d2), jnp.nan))
+    noise = track.noise_scale(window, st.noise_min_samples)
+    last = jnp.stack([jnp.where(trusted[:, None], sp, state.last[0]), state.last[0]])
+    last_q = jnp.stack([q, state.last_q[0]])
+    streak = jnp.where(trusted, state.streak + 1, 0)
+
+    # 3. Broyden update over the filtered secant since the last update
     dq_ref = q - state.q_ref
     moved = jnp.sqrt(jnp.sum(dq_ref**2)) >= st.secant_step
     jac = jax.tree.map(lambda a, b: jnp.where(moved, a, b), upd(state.jac, dq_ref, s_t - state.s_ref), state.jac)
     q_ref = jnp.where(moved, q, state.q_ref)
     s_ref = jnp.where(moved, s_t, state.s_ref)
-    anchor = jnp.where(trusted[:, None], sp, state.anchor)
+    anchor = jnp.where(trusted[:, None], xf, state.anchor)
     anchor_q = jnp.where(trusted[:, None], q[None, :], state.anchor_q)
     age = jnp.where(trusted, 0, state.age + 1)
     n_ok = jnp.sum(trusted)
     enough = n_ok >= st.min_points
 
     def err(k):
-        d = jnp.linalg.norm((sp - plan_s[k].reshape(nt, 2)), axis=-1)
+        d = jnp.linalg.norm((xf - plan_s[k].reshape(nt, 2)), axis=-1)
         return jnp.max(jnp.where(trusted, d, 0.0))
 
-    # 3. waypoint switching; the estimate restarts from the plan's at the waypoint reached
+    # 4. waypoint switching; the estimate restarts from the plan's at the waypoint reached
     wp = state.wp
-    last = wp >= n_wp - 1
-    switch = ~last & enough & (err(wp) <= st.waypoint_tol_px)
+    final = wp >= n_wp - 1
+    switch = ~final & enough & (err(wp) <= jnp.maximum(st.waypoint_tol_px, st.waypoint_sigmas * noise))
     J_now = jnp.where(switch, plan_J[wp].astype(q.dtype), jac.J)
     jac = jac.replace(J=J_now)
     wp = jnp.where(switch, wp + 1, wp)
     e_max = err(wp)
     at_goal = (wp >= n_wp - 1) & (e_max <= st.goal_tol_px)
     settled = jnp.where(at_goal, state.settled + jnp.all(trusted).astype(jnp.int32), 0)
-    goal = settled >= st.settle_steps
+    goal = settled >= jnp.maximum(st.settle_steps, (st.goal_sigmas * noise / st.goal_tol_px) ** 2)
     short = jnp.where(enough, 0, state.short + 1)
     lost = short >= st.lost_steps
 
-    # 4. the motion
-    e = jnp.where(rows, s - plan_s[wp].astype(q.dtype), 0.0)
+    # 5. the motion
+    e = jnp.where(rows, sf - plan_s[wp].astype(q.dtype), 0.0)
     dq_plan = None if plan_q is None else plan_q[wp].astype(q.dtype) - q
     dq = control(J_now, e, rows, st.gain, st.damping, dq_plan, st.joint_weight**2)
     dq = jnp.where(jnp.all(jnp.isfinite(dq)), dq, 0.0)
@@ -308,21 +367,26 @@ def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: Servo
     halt = done | goal | lost | ~enough
     q_new = jnp.where(halt, q, jnp.clip(q + dq, lo, hi))
     stop = jnp.where(done, state.stop, jnp.where(goal, Stop.GOAL, jnp.where(lost, Stop.LOST, Stop.RUNNING)))
-    new = ServoState(q=q_new, jac=jac, wp=wp, anchor=anchor, anchor_q=anchor_q, age=age, q_ref=q_ref, s_ref=s_ref,
+    new = ServoState(q=q_new, jac=jac, wp=wp, anchor=anchor, anchor_q=anchor_q, var=var, age=age, last=last,
+                     last_q=last_q, streak=streak, window=window, noise=noise, t=state.t + 1, q_ref=q_ref, s_ref=s_ref,
                      short=short, settled=settled, stop=stop.astype(jnp.int32), steps=state.steps + (~halt).astype(jnp.int32))
     # a frozen rollout keeps its whole state
     new = jax.tree.map(lambda a, b: jnp.where(done, b, a), new, state)
-    return new, (s, trusted, wp, e_max, done)
+    return new, (s, trusted, wp, e_max, new.noise, done)
 
 
 def init_state(settings: ServoSettings, q0, s0, J0) -> ServoState:
     """Controller state at the start ``q0`` (nq,), with start features ``s0`` (ns,) and ``Ĵ0`` (ns, nq)."""
     nt, nq = s0.shape[0] // 2, q0.shape[0]
-    jac = broyden(settings.alpha, 0.0, settings.max_innovation).init(J0.astype(q0.dtype))
-    return ServoState(q=q0, jac=jac, wp=jnp.zeros((), jnp.int32), anchor=s0.reshape(nt, 2).astype(q0.dtype),
-                      anchor_q=jnp.broadcast_to(q0, (nt, nq)), age=jnp.zeros(nt, jnp.int32), q_ref=q0,
-                      s_ref=s0.astype(q0.dtype), short=jnp.zeros((), jnp.int32), settled=jnp.zeros((), jnp.int32), stop=jnp.zeros((), jnp.int32),
-                      steps=jnp.zeros((), jnp.int32))
+    dt = q0.dtype
+    jac = broyden(settings.alpha, 0.0, settings.max_innovation).init(J0.astype(dt))
+    s0p = s0.reshape(nt, 2).astype(dt)
+    zero = lambda shape=(): jnp.zeros(shape, jnp.int32)  # noqa: E731
+    return ServoState(q=q0, jac=jac, wp=zero(), anchor=s0p, anchor_q=jnp.broadcast_to(q0, (nt, nq)),
+                      var=jnp.full(nt, settings.prior_px**2, dt), age=zero(nt), last=jnp.stack([s0p, s0p]),
+                      last_q=jnp.stack([q0, q0]), streak=zero(nt),
+                      window=jnp.full((settings.noise_window, nt, 2), jnp.nan, dt), noise=jnp.zeros((), dt), t=zero(),
+                      q_ref=q0, s_ref=s0.astype(dt), short=zero(), settled=zero(), stop=zero(), steps=zero())
 
 
 def rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: int, record: bool,
@@ -357,17 +421,19 @@ def rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: in
         state, first = carry
         y = observer(jax.random.fold_in(key, t), state.q[None])[0]
         q = state.q
-        new, (s, trusted, wp, e_max, done) = step(settings, spec, plan_s, plan_J, n_wp, state, y, plan_q)
+        new, (s, trusted, wp, e_max, noise, done) = step(settings, spec, plan_s, plan_J, n_wp, state, y, plan_q)
         first = jnp.where((first < 0) & ~done & (jnp.sum(trusted) < settings.min_points), t, first)
-        out = (q, s, trusted, wp, e_max, done) if record else None
+        out = (q, s, trusted, wp, e_max, noise, done) if record else None
         return (new, first), out
 
     (state, first), out = jax.lax.scan(body, (state, first), jnp.arange(horizon))
     trace = None
     if record:
-        q, s, trusted, wp, e_max, done = out
-        trace = Trace(q=jnp.concatenate([q, state.q[None]]), s=s, trusted=trusted, wp=wp, error=e_max, done=done)
-    return Rollout(q=state.q, stop=state.stop, steps=state.steps, wp=state.wp, first_short=first, trace=trace)
+        q, s, trusted, wp, e_max, noise, done = out
+        trace = Trace(q=jnp.concatenate([q, state.q[None]]), s=s, trusted=trusted, wp=wp, error=e_max, noise=noise,
+                      done=done)
+    return Rollout(q=state.q, stop=state.stop, steps=state.steps, wp=state.wp, first_short=first, noise=state.noise,
+                   trace=trace)
 
 
 def make_rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: int, record: bool = True,
