@@ -33,7 +33,7 @@ def noise_scale(window, min_samples):
 
 
 def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
-    """Runs the law on given target readings (T, ns): dict(q (T+1, nq), trusted (T, nt), wp (T,), noise (T,), stop, steps).
+    """Runs the law on given target readings (T, ns): dict(q (T+1, nq), trusted (T, nt), wp (T,), noise (T,), error (T,), stop, steps).
 
     Each target point is a scalar-variance Kalman track predicted by J; a reading is trusted when its
     innovation is within max(gate_px, gate_sigmas sigma) + growth * age; sigma is the MAD
@@ -59,11 +59,11 @@ def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
     q_ref, s_ref = q.copy(), plan_s[0].copy()
     short = settled = steps = 0
     stop = 0
-    qs, trs, wps, noises = [q.copy()], [], [], []
+    qs, trs, wps, noises, errs = [q.copy()], [], [], [], []
     for t in range(len(readings)):
         y = np.asarray(readings[t], np.float64)
         if stop:
-            qs.append(q.copy()); trs.append(np.zeros(nt, bool)); wps.append(wp); noises.append(sigma)
+            qs.append(q.copy()); trs.append(np.zeros(nt, bool)); wps.append(wp); noises.append(sigma); errs.append(np.nan)
             continue
         s = y[: 2 * nt].reshape(nt, 2)
         trusted = np.zeros(nt, bool)
@@ -114,14 +114,16 @@ def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
             J = plan_J[wp].copy()
             wp += 1
         e_max = err(wp)
-        if wp >= n_wp - 1 and e_max <= st.goal_tol_px:
+        within = all(np.hypot(*(xf[i] - plan_s[wp][2 * i:2 * i + 2])) <= max(st.goal_tol_px, st.goal_sigmas * np.sqrt(P[i]))
+                     for i in range(nt) if trusted[i])
+        if wp >= n_wp - 1 and within:
             settled += int(trusted.all())
         else:
             settled = 0
-        goal = settled >= max(st.settle_steps, (st.goal_sigmas * sigma / st.goal_tol_px) ** 2)
+        goal = settled >= max(st.settle_steps, min(st.track_memory, (st.goal_sigmas * sigma / st.goal_tol_px) ** 2))
         short = 0 if enough else short + 1
         lost = short >= st.lost_steps
-        trs.append(trusted); wps.append(wp); noises.append(sigma)
+        trs.append(trusted); wps.append(wp); noises.append(sigma); errs.append(e_max)
         if goal or lost:
             stop = 1 if goal else 2
         elif enough:
@@ -141,4 +143,4 @@ def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
             q = np.clip(q + dq, lo, hi)
             steps += 1
         qs.append(q.copy())
-    return dict(q=np.array(qs), trusted=np.array(trs), wp=np.array(wps), noise=np.array(noises), stop=stop, steps=steps)
+    return dict(q=np.array(qs), trusted=np.array(trs), wp=np.array(wps), noise=np.array(noises), error=np.array(errs), stop=stop, steps=steps)

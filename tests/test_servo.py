@@ -22,13 +22,13 @@ import reference_servo
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 T_LONG, T_SHORT = 400, 60
 NOISE, OUTLIERS = 0.5, 0.2
-_Q_TOL = 4e-3  # rad; float32 kernel vs float64 reference over 60 closed-loop steps (readings at float32 q): 1e-5 over
-               # the first 20 steps, then the Kalman gains (through the noise estimate) grow it; seen: 2.8e-3
+_Q_TOL = 2e-3  # rad; float32 kernel vs float64 reference over 60 closed-loop steps (readings at float32 q), through the
+               # Kalman tracks, the noise estimate and the scaled gates; seen: 1.7e-4
 _VMAP_TOL = 5e-3  # rad; batched and single programs differ in float32 rounding (1e-6: XLA vectorises a batch of 30
                   # and a batch of 1 differently), which the closed loop (Broyden, gate) grows over 60 steps; seen: 2.3e-3
-_NOISE_RTOL = 1e-2, 5e-2  # the noise estimate, float32 vs float64, over the first EARLY steps and over all: a median of
-                          # |second differences| whose J (q_t − 2 q_{t−1} + q_{t−2}) term follows q (1e-5 rad apart early: seen 0.75 %, late 2.4 %)
-EARLY = 20
+_NOISE_RTOL = 2e-2  # the noise estimate, float32 vs float64: a median of |second differences| whose Ĵ (q_t − 2 q_{t−1} + q_{t−2})
+                    # term follows q (≤ 2e-4 rad apart); seen: 0.6 %
+_ERR_TOL = 0.02  # px; the largest track error to the waypoint, same cause; seen: 1e-3
 SEEDS = np.arange(30)
 
 
@@ -77,9 +77,8 @@ def test_rollout_matches_float64_reference(free, settings, short_fn):
         np.testing.assert_allclose(np.asarray(r.trace.q[0]), ref["q"], atol=_Q_TOL)
         np.testing.assert_array_equal(np.asarray(r.trace.trusted[0])[live], ref["trusted"][live])
         np.testing.assert_array_equal(np.asarray(r.trace.wp[0])[live], ref["wp"][live])
-        noise = np.asarray(r.trace.noise[0])
-        np.testing.assert_allclose(noise[:EARLY], ref["noise"][:EARLY], rtol=_NOISE_RTOL[0], atol=1e-6)
-        np.testing.assert_allclose(noise, ref["noise"], rtol=_NOISE_RTOL[1], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(r.trace.noise[0]), ref["noise"], rtol=_NOISE_RTOL, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(r.trace.error[0])[live], ref["error"][live], atol=_ERR_TOL)
         assert int(r.stop[0]) == ref["stop"] and int(r.steps[0]) == ref["steps"]
         assert ref["wp"].max() >= 2  # the case switches waypoints
         assert not ref["trusted"].all()  # and rejects outliers
@@ -98,6 +97,19 @@ def test_joint_term_matches_float64_reference(free, settings, short_fn):
     assert int(r.stop[0]) == ref["stop"] and int(r.steps[0]) == ref["steps"]
     image_only = short_fn(*args)
     assert np.abs(np.asarray(image_only.trace.q[0]) - np.asarray(r.trace.q[0])).max() > 3 * _Q_TOL
+
+
+@pytest.mark.parametrize("noise_px", [0.5, 1.0, 2.0, 3.0])
+def test_noise_estimate_matches_the_world(settings, noise_px):
+    """The servo is never told the camera's noise: its estimate σ̂ after 80 steps (20 % outliers) is within 25 % of it."""
+    world = world_for(_path("wam_free"), noise_px, OUTLIERS)
+    q, s, J = _stand_in_plan(world, 3)
+    B = 8
+    f = servo.make_rollout(world.observer(), world.spec, settings, 80, record=False, shared_plan=True)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
+    r = f(keys, jnp.tile(jnp.asarray(q[:1]), (B, 1)), jnp.asarray(s), jnp.asarray(J), jnp.int32(3))
+    est = np.asarray(r.noise)
+    assert np.all(np.abs(est / noise_px - 1.0) <= 0.25), (noise_px, np.round(est, 3))
 
 
 @pytest.fixture(scope="module")

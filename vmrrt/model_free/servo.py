@@ -18,9 +18,10 @@ the camera's noise level, which it measures (``vmrrt.model_free.track``). One co
    least ``secant_step`` (``vmrrt.model_free.jacobian.broyden``, untrusted points keep their rows);
 4. switch to the next waypoint when the largest trusted per-point track error is below
    ``max(waypoint_tol_px, waypoint_sigmas σ̂)`` (Ĵ restarts from the plan's estimate at the waypoint
-   reached); stop at the last one after ``max(settle_steps, (goal_sigmas σ̂ / goal_tol_px)²)`` fully
-   trusted steps in a row within ``goal_tol_px``: at 3 px of noise the servo stays at the goal until
-   the mean of its readings there is certain;
+   reached); stop at the last one after ``settle_needed`` fully trusted steps in a row with every
+   track within ``max(goal_tol_px, goal_sigmas √P_i)`` of it (``P_i``: the track's variance): the servo
+   stays at the goal until its tracks have averaged enough readings (``track_memory`` at most) for their
+   noise to fall below ``goal_tol_px``, then accepts a track error within its own uncertainty;
 5. with >= ``min_points`` trusted target points, step by the damped pseudo-inverse
    ``Δq = −λ (ĴᵀWĴ + μI + β I)⁻¹ (ĴᵀW e − β (q_k − q))`` (W: trusted rows, e: track errors), scaled to
    ``‖Δq‖∞ <= max_step`` and clipped into the data-sheet joint limits; with fewer, hold still,
@@ -89,14 +90,16 @@ class ServoSettings:
       damping:         μ of the damped pseudo-inverse, relative to trace(ĴᵀWĴ)/nq
       waypoint_tol_px: largest per-point track error at which an intermediate waypoint counts as reached
                        (the floor: ``waypoint_sigmas σ̂`` where larger)
-      goal_tol_px:     largest per-point track error at which the last waypoint counts as reached
-      settle_steps:    fully trusted steps within ``goal_tol_px`` in a row before GOAL (servoing on
-                       meanwhile: one noisy reading below the tolerance is not a stop)
+      goal_tol_px:     largest per-point track error at which the last waypoint counts as reached (the floor:
+                       ``goal_sigmas √P_i`` where larger, P_i the track's variance)
+      settle_steps:    fully trusted steps within the goal tolerance in a row before GOAL (servoing on
+                       meanwhile: one noisy reading below the tolerance is not a stop); the floor of ``settle_needed``
       gate_px:         innovation gate of a track updated at the previous step, px (the floor)
       gate_sigmas:     ... and at least this many times the measured noise σ̂
       gate_growth_px:  gate growth per step the point was not trusted, px
       waypoint_sigmas: intermediate waypoint tolerance in units of σ̂
-      goal_sigmas:     GOAL needs at least ``(goal_sigmas σ̂ / goal_tol_px)²`` settled steps (their mean is certain)
+      goal_sigmas:     goal tolerance in units of a track's standard deviation; GOAL needs
+                       ``min(track_memory, (goal_sigmas σ̂ / goal_tol_px)²)`` settled steps at least
       track_memory:    a track averages at most about this many readings (variance floor σ̂² / track_memory)
       model_error:     κ: the tracks' process noise is κ times their predicted motion ‖Ĵ_i Δq‖ (1: Ĵ may be
                        wrong by its own size, so a moving track follows its readings and a resting one averages)
@@ -116,13 +119,13 @@ class ServoSettings:
     max_step: float = 0.03
     damping: float = 1e-6
     waypoint_tol_px: float = 6.0
-    goal_tol_px: float = 1.0
+    goal_tol_px: float = 1.5
     settle_steps: int = 3
     gate_px: float = 8.0
     gate_sigmas: float = 6.0
     gate_growth_px: float = 2.0
     waypoint_sigmas: float = 2.0
-    goal_sigmas: float = 3.0
+    goal_sigmas: float = 2.5
     model_error: float = 1.0
     track_memory: float = 8.0
     prior_px: float = 2.0
@@ -290,6 +293,13 @@ def control(J: jax.Array, e: jax.Array, w: jax.Array, gain: float, damping: floa
     return -gain * cholesky_solve(A, [b[i][None] for i in range(nq)], floor=mu)[:, 0]
 
 
+def settle_needed(settings: ServoSettings, noise):
+    """Settled steps needed before GOAL at measured noise ``σ̂`` (px): ``max(settle_steps, min(track_memory, (goal_sigmas σ̂ / goal_tol_px)²))``,
+    the readings a track must average for its noise to fall below ``goal_tol_px`` (today's ``settle_steps`` when noise-free)."""
+    st = settings
+    return jnp.maximum(st.settle_steps, jnp.minimum(st.track_memory, (st.goal_sigmas * noise / st.goal_tol_px) ** 2))
+
+
 def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: ServoState, y: jax.Array, plan_q=None):
     """One control step of one rollout, given the reading ``y`` (ny,) at ``state.q``; ``plan_q`` (Kmax, nq)
     the joint waypoints (None or NaN rows: image only).
@@ -317,7 +327,7 @@ def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: Servo
     xf, var = track.correct(pred, var_pred, sp, trusted, sigma**2, st.track_memory)
     rows = jnp.repeat(trusted, 2)
     sf = xf.reshape(-1)
-    s_t = jnp.where(rows, s, jnp.nan)
+    s_t = jnp.where(rows, sf, jnp.nan)  # the filtered tracks enter the Broyden secant
 
     # 2. the noise: second differences of points trusted three steps in a row
     d2 = track.second_difference(sp, state.last[0], state.last[1], Jp, q, state.last_q[0], state.last_q[1])
@@ -335,14 +345,17 @@ def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: Servo
     q_ref = jnp.where(moved, q, state.q_ref)
     s_ref = jnp.where(moved, s_t, state.s_ref)
     anchor = jnp.where(trusted[:, None], xf, state.anchor)
+    var = jnp.where(trusted, var, state.var)  # an untrusted track keeps its last update (predict grows it from there)
     anchor_q = jnp.where(trusted[:, None], q[None, :], state.anchor_q)
     age = jnp.where(trusted, 0, state.age + 1)
     n_ok = jnp.sum(trusted)
     enough = n_ok >= st.min_points
 
+    def dist(k):
+        return jnp.linalg.norm((xf - plan_s[k].reshape(nt, 2)), axis=-1)
+
     def err(k):
-        d = jnp.linalg.norm((xf - plan_s[k].reshape(nt, 2)), axis=-1)
-        return jnp.max(jnp.where(trusted, d, 0.0))
+        return jnp.max(jnp.where(trusted, dist(k), 0.0))
 
     # 4. waypoint switching; the estimate restarts from the plan's at the waypoint reached
     wp = state.wp
@@ -352,9 +365,10 @@ def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: Servo
     jac = jac.replace(J=J_now)
     wp = jnp.where(switch, wp + 1, wp)
     e_max = err(wp)
-    at_goal = (wp >= n_wp - 1) & (e_max <= st.goal_tol_px)
+    goal_tol = jnp.maximum(st.goal_tol_px, st.goal_sigmas * jnp.sqrt(var))  # per point: the track's own uncertainty
+    at_goal = (wp >= n_wp - 1) & jnp.all(jnp.where(trusted, dist(wp) <= goal_tol, True))
     settled = jnp.where(at_goal, state.settled + jnp.all(trusted).astype(jnp.int32), 0)
-    goal = settled >= jnp.maximum(st.settle_steps, (st.goal_sigmas * noise / st.goal_tol_px) ** 2)
+    goal = settled >= settle_needed(st, noise)
     short = jnp.where(enough, 0, state.short + 1)
     lost = short >= st.lost_steps
 
@@ -515,4 +529,4 @@ def direct_start(key, observer: Observer, spec: Spec, q0, q_goal, *, delta: floa
 
 
 __all__ = ["Rollout", "ServoSettings", "ServoState", "Stop", "Trace", "control", "direct_start", "init_state",
-           "make_rollout", "pad_plan", "rollout", "step"]
+           "make_rollout", "pad_plan", "rollout", "settle_needed", "step"]
