@@ -1,15 +1,21 @@
 """``vmrrt.plan``: plan on a simulated scene, the glue between the two sides.
 
 It takes the scene's ``World`` (``vmrrt.app.worlds.world_for``) and hands only its ``observer()`` and
-the model-free ``spec`` to the problem definition and to ``plan_with``.
+the model-free ``spec`` to the problem definition and to ``plan_with``. Between the two, the safety
+margin follows the data (``vmrrt.model_free.margin``): the camera's noise is measured on the teaching
+readings and the margin grows with it (``settings.margin_px`` is the floor).
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from vmrrt.app.worlds import LRU, resolve_scene, world_for
+from vmrrt.model_free.margin import margin_for, repeat_noise
 from vmrrt.model_free.planner.birrt import plan_batch_with, plan_with
 from vmrrt.model_free.planner.plan import Plan
 from vmrrt.model_free.planner.problem import define
@@ -47,6 +53,22 @@ def _settings(settings, estimator, margin_px) -> PlannerSettings:
     return st
 
 
+def measured_noise(problem: dict) -> float:
+    """The camera's noise σ̂ (px) measured on a problem's repeated teaching readings (NaN: none repeated)."""
+    m = problem["memory"]
+    n = int(m.count)
+    return repeat_noise(np.asarray(m.q)[:n], np.asarray(m.y)[:n])
+
+
+def _with_margin(st: PlannerSettings, margin_px, sigma: float) -> PlannerSettings:
+    """``st`` with the margin given, or the one the measured noise asks for (``settings.margin_px`` the floor)."""
+    return st.replace(margin_px=float(margin_px) if margin_px is not None else margin_for(sigma, st.margin_px))
+
+
+def _noted(plan: Plan, sigma: float) -> Plan:
+    return dataclasses.replace(plan, settings={**plan.settings, "measured_noise_px": float(sigma) if np.isfinite(sigma) else None})
+
+
 def plan_problem(scene, observer, seed: int, st: PlannerSettings) -> dict:
     """``plan_with``'s per-problem arguments for a seed on a scene: start and goal taught, the memory pre-filled
     through ``observer``."""
@@ -68,18 +90,22 @@ def plan(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 
       noise_px:      Gaussian pixel noise
       estimator:     "tukey", "huber" or "ls"; None: ``settings.estimator`` ("tukey" by default).
                      Given, it replaces ``settings.estimator``.
-      margin_px:     pixel safety margin; None: ``settings.margin_px`` (10 px by default). Given, it
-                     replaces ``settings.margin_px``.
+      margin_px:     pixel safety margin, used as given; None: ``margin_for(σ̂, settings.margin_px)``, at least
+                     ``settings.margin_px`` (10 px by default) and ``7 σ̂`` where the measured noise σ̂ is larger
       settings:      ``PlannerSettings``
 
     Returns:
-      ``Plan`` (``Plan.as_dict()`` is the CLI's JSON object).
+      ``Plan`` (``Plan.as_dict()`` is the CLI's JSON object); ``plan.settings["margin_px"]`` is the margin
+      used and ``plan.settings["measured_noise_px"]`` the noise σ̂ measured on the teaching readings (px).
     """
     sc = resolve_scene(scene)
-    st = _settings(settings, estimator, margin_px)
+    st = _settings(settings, estimator, None)
     observer = observer_of(world_for(sc, noise_px, outlier_ratio))
     pr = plan_problem(sc, observer, seed, st)
-    return plan_with(observer, sc.spec, pr.pop("start_y"), pr.pop("goal_s"), pr.pop("memory"), settings=st, **pr)
+    sigma = measured_noise(pr)
+    st = _with_margin(st, margin_px, sigma)
+    return _noted(plan_with(observer, sc.spec, pr.pop("start_y"), pr.pop("goal_s"), pr.pop("memory"), settings=st, **pr),
+                  sigma)
 
 
 def plan_batch(scene, *, seeds, outlier_ratio: float = 0.0, noise_px: float = 0.0, estimator: str | None = None,
@@ -87,15 +113,20 @@ def plan_batch(scene, *, seeds, outlier_ratio: float = 0.0, noise_px: float = 0.
     """``plan`` for many seeds in one batch (``vmrrt.plan_batch_with``): one ``Plan`` per seed, in order.
 
     Each seed's plan is the one ``plan`` gives up to the batch's timing fields (``plan_time_s``:
-    the batch's wall time over its plans; ``batch_time_s``: the whole).
+    the batch's wall time over its plans; ``batch_time_s``: the whole). The batch shares one margin: the
+    one the median of its problems' measured noise asks for (the problems share one camera).
     """
     sc = resolve_scene(scene)
-    st = _settings(settings, estimator, margin_px)
+    st = _settings(settings, estimator, None)
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("plan_batch needs at least one seed")
     observer = observer_of(world_for(sc, noise_px, outlier_ratio))
-    return plan_batch_with(observer, sc.spec, [plan_problem(sc, observer, s, st) for s in seeds], settings=st)
+    problems = [plan_problem(sc, observer, s, st) for s in seeds]
+    sigmas = np.array([measured_noise(p) for p in problems])
+    sigma = float(np.median(sigmas[np.isfinite(sigmas)])) if np.isfinite(sigmas).any() else float("nan")
+    st = _with_margin(st, margin_px, sigma)
+    return [_noted(p, s) for p, s in zip(plan_batch_with(observer, sc.spec, problems, settings=st), sigmas)]
 
 
 __all__ = ["plan", "plan_batch", "plan_problem", "observer_of"]
