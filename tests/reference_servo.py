@@ -57,7 +57,8 @@ def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
     window = np.full((st.noise_window, nt, 2), np.nan)
     sigma = 0.0
     q_ref, s_ref = q.copy(), plan_s[0].copy()
-    short = settled = steps = 0
+    short = settled = steps = stall = 0
+    best = np.inf
     stop = 0
     qs, trs, wps, noises, errs = [q.copy()], [], [], [], []
     for t in range(len(readings)):
@@ -110,9 +111,16 @@ def rollout(readings, spec, st, q0, plan_s, plan_J, n_wp, plan_q=None):
             d = [np.hypot(*(xf[i] - plan_s[k][2 * i:2 * i + 2])) for i in range(nt) if trusted[i]]
             return max(d) if d else 0.0
 
-        if wp < n_wp - 1 and enough and err(wp) <= max(st.waypoint_tol_px, st.waypoint_sigmas * sigma):
+        if enough:  # progress towards the current waypoint
+            if err(wp) < best - st.stall_px:
+                best, stall = err(wp), 0
+            else:
+                stall += 1
+        reached = err(wp) <= max(st.waypoint_tol_px, st.waypoint_sigmas * sigma)
+        if wp < n_wp - 1 and enough and (reached or stall >= st.stall_steps):
             J = plan_J[wp].copy()
             wp += 1
+            best, stall = np.inf, 0
         e_max = err(wp)
         within = all(np.hypot(*(xf[i] - plan_s[wp][2 * i:2 * i + 2])) <= max(st.goal_tol_px, st.goal_sigmas * np.sqrt(P[i]))
                      for i in range(nt) if trusted[i])

@@ -12,7 +12,7 @@ import pytest
 
 import vmrrt
 from vmrrt.world.grade import Outcome
-from vmrrt.app.run import EXECUTION_FIELDS, PLAN_FIELDS, run
+from vmrrt.app.run import EXECUTION_FIELDS, PLAN_FIELDS, execute_plans, run
 from vmrrt.world.scenegen import check_flagship
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -96,6 +96,19 @@ def test_planned_execution_succeeds_on_flagship(flagship_plans):
         outcomes.append(Outcome(int(res.grades.outcome[0])).name)
     print(f"planned execution, 20 % outliers: {outcomes.count('SUCCESS')}/30 succeed", collections.Counter(outcomes))
     assert outcomes.count("SUCCESS") >= 28, outcomes
+
+
+def test_planned_execution_holds_under_a_noisy_camera():
+    """Flagship, 20 % outliers, 2 px noise, seeds 0-29: plan with seed s (margin from the measured noise), execute it
+    with rollout seed s, all 30 in one batched call: >= 27 succeed and none lets the box hide the target."""
+    noise = 2.0
+    plans = [vmrrt.plan(FLAGSHIP, seed=s, noise_px=noise, outlier_ratio=OUTLIERS) for s in range(30)]
+    solved = [p for p in plans if p.solved]
+    assert all(p.settings["margin_px"] >= 12.0 for p in plans), [round(p.settings["margin_px"], 1) for p in plans]
+    g, _ = execute_plans(FLAGSHIP, solved, seeds=[p.seed for p in solved], noise_px=noise, outlier_ratio=OUTLIERS)
+    outcomes = collections.Counter(Outcome(int(o)).name for o in g.outcome)
+    assert int(g.success.sum()) >= 27, (len(solved), outcomes)
+    assert outcomes["OCCLUSION"] == 0, outcomes
 
 
 def test_bad_input():

@@ -1,11 +1,13 @@
 """``vmrrt.run``: plan (or load, or skip for the direct baseline), execute R servo rollouts, grade them.
 
 The result's ``as_dict()`` is the public contract of ``vmrrt run --json`` (keep it stable):
-the plan fields of ``Plan.as_dict()`` followed by the execution fields (``EXECUTION_FIELDS``).
+the plan fields of ``Plan.as_dict()`` and ``margin_px`` (the safety margin the plan used, from
+``plan.settings``; it grows with the measured noise, ``vmrrt.model_free.margin``) followed by the
+execution fields (``EXECUTION_FIELDS``).
 
 With ``direct=True`` there is no plan; its fields are filled as: ``solved`` None, ``plan_time_s``
 0.0, ``waypoints`` 0, ``path_q`` and ``path_s`` empty lists, ``min_fov_margin_px`` and
-``min_occlusion_margin_px`` None, ``measurements`` the readings the baseline took per rollout
+``min_occlusion_margin_px`` None, ``margin_px`` None, ``measurements`` the readings the baseline took per rollout
 before moving (exploration and teaching), ``outliers_detected`` None, ``exploratory_motions`` the
 exploratory motions per rollout, ``failure_reason`` None.
 
@@ -30,13 +32,14 @@ from vmrrt.app import simulate
 from vmrrt.app.worlds import LRU, resolve_scene, world_for
 from vmrrt.model_free.compile_clock import TRACES
 from vmrrt.model_free.planner import Plan
+from vmrrt.model_free.waypoints import repair
 from vmrrt.model_free.servo import Rollout, ServoSettings, direct_start, make_rollout, pad_plan
 from vmrrt.world.camera import World, scene_key
 from vmrrt.world.grade import Grades, Outcome, grade
 from vmrrt.world.scene import Scene
 
 PLAN_FIELDS = ("scene", "seed", "solved", "plan_time_s", "waypoints", "path_q", "path_s", "min_fov_margin_px",
-               "min_occlusion_margin_px", "measurements", "outliers_detected", "exploratory_motions", "failure_reason")
+               "min_occlusion_margin_px", "margin_px", "measurements", "outliers_detected", "exploratory_motions", "failure_reason")
 EXECUTION_FIELDS = ("executed", "success_rate", "final_error_px", "min_true_occlusion_margin_px",
                     "min_true_fov_margin_px", "failure_reasons", "occlusion_events", "joint_limit_violations")
 DEFAULT_HORIZON = 600
@@ -167,6 +170,15 @@ def _direct_fn(world: World):
     return _DIRECTS.get(_world_key(world), make)
 
 
+def servo_waypoints(plan, ns: int) -> np.ndarray:
+    """The image waypoints the servo follows: the plan's target readings (K, ns), outlier readings replaced from their
+    neighbours' predictions (``vmrrt.model_free.waypoints.repair``; a plan of fewer than 3 waypoints as it is)."""
+    s = np.asarray(plan.s, np.float32)[:, :ns]
+    if len(s) < 3 or not np.all(np.isfinite(s)):
+        return s  # pad_plan names a NaN waypoint
+    return repair(np.asarray(plan.q), s, np.asarray(plan.J)[:, :ns])[0]
+
+
 def plan_bucket(K: int) -> int:
     """Padded plan length: the next power of two >= max(K, MIN_BUCKET), so plans of similar length share a compilation."""
     return max(MIN_BUCKET, 1 << max(0, int(K) - 1).bit_length())
@@ -230,13 +242,14 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
         the_plan = _get_plan(sc, plan, seed=seed, outlier_ratio=outlier_ratio, noise_px=noise_px,
                              estimator=estimator, margin_px=margin_px, settings=planner_settings)
         plan_fields = dict(the_plan.as_dict())
+        plan_fields["margin_px"] = (getattr(the_plan, "settings", None) or {}).get("margin_px")
         if not bool(the_plan.solved):
             return RunResult(plan_fields, False, the_plan, None, None, None, settings, int(horizon))
         q_plan = np.asarray(the_plan.q)
         if q_plan.ndim != 2 or q_plan.shape[1] != spec.nq:
             raise ValueError(f"plan joint waypoints have shape {q_plan.shape}; the scene has nq = {spec.nq}")
         K = len(q_plan)
-        s, J, K = pad_plan(np.asarray(the_plan.s)[:, : spec.ns], np.asarray(the_plan.J), plan_bucket(K))
+        s, J, K = pad_plan(servo_waypoints(the_plan, spec.ns), np.asarray(the_plan.J), plan_bucket(K))
         if not np.all(np.isfinite(q_plan)):
             raise ValueError("plan joint waypoints must be finite (NaN in a waypoint's q)")
         pq = q_plan.astype(np.float32)[np.minimum(np.arange(len(s)), K - 1)]  # padded like s and J
@@ -245,6 +258,47 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
         waypoints_s = np.broadcast_to(s, (R,) + s.shape)
 
     return _graded(world, r, plan_fields, bool(direct), the_plan, waypoints_s, settings, int(horizon))
+
+
+def execute_plans(scene, plans, *, seeds, noise_px: float = 0.0, outlier_ratio: float = 0.0,
+                  horizon: int = DEFAULT_HORIZON, settings: ServoSettings | None = None) -> tuple[Grades, Rollout]:
+    """Executes several solved plans in one batched rollout call: rollout i runs ``plans[i]`` with key ``PRNGKey(seeds[i])``.
+
+    Plans are padded to one common length (``plan_bucket`` of the longest), so B plans of any lengths
+    compile once per bucket and batch size.
+
+    Args:
+      scene:         a ``Scene`` or the path of an MJCF scene
+      plans:         B solved ``Plan`` objects (repeat a plan to run it with several seeds)
+      seeds:         B rollout seeds                                              (B,)
+      noise_px, outlier_ratio: the camera
+      horizon:       control steps per rollout T
+      settings:      ``ServoSettings`` (None: defaults)
+
+    Returns:
+      (``Grades`` (B,), ``Rollout`` (B,), with its trace)
+    """
+    plans, seeds = list(plans), np.asarray(seeds, np.int64).reshape(-1)
+    if len(plans) == 0 or len(plans) != len(seeds):
+        raise ValueError(f"execute_plans needs B >= 1 plans and as many seeds, got {len(plans)} plans and {len(seeds)} seeds")
+    unsolved = [i for i, p in enumerate(plans) if not bool(p.solved)]
+    if unsolved:
+        raise ValueError(f"execute_plans runs solved plans only; plans {unsolved[:5]} are not solved")
+    sc = resolve_scene(scene)
+    world = world_for(sc, noise_px, outlier_ratio)
+    settings = ServoSettings() if settings is None else settings
+    ns = sc.spec.ns
+    kmax = plan_bucket(max(len(p.q) for p in plans))
+    padded = [pad_plan(servo_waypoints(p, ns), np.asarray(p.J), kmax) for p in plans]
+    s = np.stack([x[0] for x in padded])
+    J = np.stack([x[1] for x in padded])
+    n = np.array([x[2] for x in padded], np.int32)
+    pq = np.stack([np.asarray(p.q, np.float32)[np.minimum(np.arange(kmax), len(p.q) - 1)] for p in plans])
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+    q0 = jnp.tile(jnp.asarray(sc.start_q, jnp.float32), (len(plans), 1))
+    r = _rollout_fn(world, settings, int(horizon), False)(keys, q0, jnp.asarray(s), jnp.asarray(J), jnp.asarray(n),
+                                                          jnp.asarray(pq))
+    return grade(world, np.asarray(r.trace.q), np.asarray(r.stop), np.asarray(r.steps)), r
 
 
 def _graded(world, r: Rollout, plan_fields, direct, the_plan, waypoints_s, settings, horizon) -> RunResult:
@@ -271,5 +325,5 @@ def _get_plan(scene: Scene, plan, **kw):
     return simulate.plan(scene, **kw)
 
 
-__all__ = ["EXECUTION_FIELDS", "PLAN_FIELDS", "RunResult", "Trajectories", "direct_inputs", "plan_bucket", "resolve_scene",
+__all__ = ["EXECUTION_FIELDS", "PLAN_FIELDS", "RunResult", "Trajectories", "direct_inputs", "execute_plans", "plan_bucket", "resolve_scene",
            "rollout_keys", "run", "world_for"]

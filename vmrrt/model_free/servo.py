@@ -17,7 +17,8 @@ the camera's noise level, which it measures (``vmrrt.model_free.track``). One co
 3. Broyden-update ``Ĵ`` with the filtered secant since the last update once the joints moved at
    least ``secant_step`` (``vmrrt.model_free.jacobian.broyden``, untrusted points keep their rows);
 4. switch to the next waypoint when the largest trusted per-point track error is below
-   ``max(waypoint_tol_px, waypoint_sigmas σ̂)`` (Ĵ restarts from the plan's estimate at the waypoint
+   ``max(waypoint_tol_px, waypoint_sigmas σ̂)``, or has not fallen by ``stall_px`` for ``stall_steps``
+   steps (a waypoint whose readings do not fit one view; Ĵ restarts from the plan's estimate at the waypoint
    reached); stop at the last one after ``settle_needed`` fully trusted steps in a row with every
    track within ``max(goal_tol_px, goal_sigmas √P_i)`` of it (``P_i``: the track's variance): the servo
    stays at the goal until its tracks have averaged enough readings (``track_memory`` at most) for their
@@ -106,6 +107,10 @@ class ServoSettings:
       prior_px:        standard deviation of the start features (the plan's first waypoint), px
       noise_window:    W, steps of second differences the noise is measured over (static)
       noise_min_samples: second differences (coordinates) needed before σ̂ is used
+      stall_steps:     an intermediate waypoint also counts as reached after this many steps in which its track
+                       error did not fall by ``stall_px`` (its readings may not fit one view: the servo is as
+                       close as it gets, and the next waypoint leads on)
+      stall_px:        the fall that counts as progress, px
       min_points:      trusted target points needed to move (3: the image error has full rank)
       lost_steps:      steps in a row with fewer than ``min_points`` before the rollout is LOST
       secant_step:     joint motion ‖Δq‖ (rad) between two Broyden updates (longer secants, less noise)
@@ -131,6 +136,8 @@ class ServoSettings:
     prior_px: float = 2.0
     noise_window: int = 32
     noise_min_samples: int = 16
+    stall_steps: int = 40
+    stall_px: float = 0.5
     min_points: int = 3
     lost_steps: int = 10
     secant_step: float = 0.02
@@ -152,6 +159,8 @@ class ServoSettings:
                 raise ValueError(f"servo setting {name} must be >= 0, got {getattr(self, name)}")
         if self.noise_window < 1 or self.noise_min_samples < 1:
             raise ValueError(f"noise_window and noise_min_samples must be >= 1, got {self.noise_window}, {self.noise_min_samples}")
+        if self.stall_steps < 1 or not self.stall_px >= 0:
+            raise ValueError(f"stall_steps must be >= 1 and stall_px >= 0, got {self.stall_steps}, {self.stall_px}")
         if self.lost_steps < 1 or self.min_points < 1 or self.settle_steps < 1:
             raise ValueError(f"lost_steps and min_points must be >= 1, got {self.lost_steps}, {self.min_points}")
 
@@ -182,6 +191,8 @@ class ServoState:
       s_ref:    trusted readings there, NaN where not              (ns,)
       short:    steps in a row with too few trusted points         ()
       settled:  fully trusted steps in a row within the goal tolerance ()
+      best:     smallest track error to the current intermediate waypoint so far, px ()
+      stall:    steps since ``best`` last fell by ``stall_px``          ()
       stop:     ``Stop`` code; the rollout is frozen once nonzero  ()
       steps:    motions made                                       ()
     """
@@ -203,6 +214,8 @@ class ServoState:
     s_ref: jax.Array
     short: jax.Array
     settled: jax.Array
+    best: jax.Array
+    stall: jax.Array
     stop: jax.Array
     steps: jax.Array
 
@@ -360,7 +373,14 @@ def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: Servo
     # 4. waypoint switching; the estimate restarts from the plan's at the waypoint reached
     wp = state.wp
     final = wp >= n_wp - 1
-    switch = ~final & enough & (err(wp) <= jnp.maximum(st.waypoint_tol_px, st.waypoint_sigmas * noise))
+    e_wp = err(wp)
+    better = e_wp < state.best - st.stall_px
+    best = jnp.where(enough & better, e_wp, state.best)
+    stall = jnp.where(enough & ~better, state.stall + 1, jnp.where(enough, 0, state.stall))
+    reached = e_wp <= jnp.maximum(st.waypoint_tol_px, st.waypoint_sigmas * noise)
+    switch = ~final & enough & (reached | (stall >= st.stall_steps))
+    best = jnp.where(switch, jnp.inf, best)
+    stall = jnp.where(switch, 0, stall)
     J_now = jnp.where(switch, plan_J[wp].astype(q.dtype), jac.J)
     jac = jac.replace(J=J_now)
     wp = jnp.where(switch, wp + 1, wp)
@@ -383,7 +403,7 @@ def step(settings: ServoSettings, spec: Spec, plan_s, plan_J, n_wp, state: Servo
     stop = jnp.where(done, state.stop, jnp.where(goal, Stop.GOAL, jnp.where(lost, Stop.LOST, Stop.RUNNING)))
     new = ServoState(q=q_new, jac=jac, wp=wp, anchor=anchor, anchor_q=anchor_q, var=var, age=age, last=last,
                      last_q=last_q, streak=streak, window=window, noise=noise, t=state.t + 1, q_ref=q_ref, s_ref=s_ref,
-                     short=short, settled=settled, stop=stop.astype(jnp.int32), steps=state.steps + (~halt).astype(jnp.int32))
+                     short=short, settled=settled, best=best, stall=stall, stop=stop.astype(jnp.int32), steps=state.steps + (~halt).astype(jnp.int32))
     # a frozen rollout keeps its whole state
     new = jax.tree.map(lambda a, b: jnp.where(done, b, a), new, state)
     return new, (s, trusted, wp, e_max, new.noise, done)
@@ -400,7 +420,8 @@ def init_state(settings: ServoSettings, q0, s0, J0) -> ServoState:
                       var=jnp.full(nt, settings.prior_px**2, dt), age=zero(nt), last=jnp.stack([s0p, s0p]),
                       last_q=jnp.stack([q0, q0]), streak=zero(nt),
                       window=jnp.full((settings.noise_window, nt, 2), jnp.nan, dt), noise=jnp.zeros((), dt), t=zero(),
-                      q_ref=q0, s_ref=s0.astype(dt), short=zero(), settled=zero(), stop=zero(), steps=zero())
+                      q_ref=q0, s_ref=s0.astype(dt), short=zero(), settled=zero(),
+                      best=jnp.full((), jnp.inf, dt), stall=zero(), stop=zero(), steps=zero())
 
 
 def rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: int, record: bool,
