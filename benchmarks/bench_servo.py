@@ -69,7 +69,7 @@ def run(sizes, T: int, repeats: int, seed: int, scene_path: str, breakdown: bool
     scene = load_scene(scene_path)
     world = World(scene, 0.5, 0.2)
     obs = world.observer()
-    settings = servo.ServoSettings(noise_px=0.5)
+    settings = servo.ServoSettings()  # the servo measures the noise itself
     ps, pJ = jax.jit(lambda k: servo.direct_start(k, obs, scene.spec, scene.start_q, scene.goal_q))(jax.random.PRNGKey(seed))
     f = servo.make_rollout(obs, scene.spec, settings, T, record=True, shared_plan=True)
     pq = jnp.asarray(np.stack([scene.start_q, scene.goal_q]), jnp.float32)  # joint waypoints: the law as plans run it

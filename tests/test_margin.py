@@ -45,6 +45,7 @@ def test_repeat_noise_ignores_unrepeated_rows_and_gross_outliers():
 def test_margin_for_has_todays_margin_as_floor():
     assert margin_for(0.5, 10.0) == 10.0
     assert margin_for(3.0, 10.0) == pytest.approx(21.0)
+    assert margin_for(1.0, 10.0, 6.0, 6.0) == pytest.approx(12.0)
     assert margin_for(float("nan"), 10.0) == 10.0
     with pytest.raises(ValueError, match="floor_px"):
         margin_for(1.0, -1.0)

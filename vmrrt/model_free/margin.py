@@ -5,12 +5,15 @@ the memory holds groups of readings of one configuration. Within a group, the di
 clean readings of a coordinate is ``N(0, 2 σ²)``; corrupted readings (random pixels, swapped
 points) lie far away. ``repeat_noise`` takes the MAD scale of those differences and trims them
 at ``TRIM`` scales until it settles (outliers leave, the clean core stays), so it measures ``σ``
-at 40 % outliers too. ``margin_for`` turns it into the margin: ``max(floor_px, sigmas · σ̂)``.
+at 40 % outliers too. ``margin_for`` turns it into the margin: ``max(floor_px, base_px + sigmas · σ̂)``.
 
-Why ``sigmas = 7`` by default: the servo reaches an intermediate waypoint within
-``max(6 px, 2 σ̂)`` and the plan's predicted readings carry their own noise (about ``4 σ`` on a
-hull distance); ``7 σ ≥ 6 + 4 σ`` for ``σ ≥ 2`` px, and below about 1.4 px the 10 px floor
-(today's margin) rules.
+Why ``7 σ̂`` by default (``base_px`` 0): the servo reaches an intermediate waypoint within
+``max(6 px, 2 σ̂)`` and the plan's readings carry their own noise (about ``4 σ`` on a hull
+distance); ``7 σ ≥ 6 + 4 σ`` for ``σ ≥ 2`` px, and below about 1.4 px the 10 px floor (today's
+margin) rules. Measured on the flagship at 2 px and 20 % outliers, seeds 0–29, one rollout each:
+``7 σ̂`` (13–16 px) 29 of 30 succeed, one OCCLUSION (seed 8: its joint path is occluded in ground
+truth between waypoints; planned with 18 px it is clean); ``6 px + 6 σ̂`` (17–19 px) 26 of 30, every
+joint path clean but two servo OCCLUSIONs, one TIMEOUT and one INACCURATE (2.3–2.9 px from the goal).
 
 Model-free: only joint readings and the image readings delivered at them.
 
@@ -26,6 +29,7 @@ MAD_NORMAL = 0.6744897501960817  # Φ⁻¹(3/4): median |x| of a standard normal
 TRIM = 4.0  # differences beyond this many scales are outliers
 MIN_PAIRS = 8  # fewer clean pairwise differences than this: no estimate
 DEFAULT_SIGMAS = 7.0
+DEFAULT_BASE_PX = 0.0
 
 
 def repeat_noise(q, y, *, max_iter: int = 10) -> float:
@@ -68,16 +72,16 @@ def repeat_noise(q, y, *, max_iter: int = 10) -> float:
     return float(scale / np.sqrt(2.0))
 
 
-def margin_for(noise_px: float, floor_px: float, sigmas: float = DEFAULT_SIGMAS) -> float:
-    """The pixel safety margin for a camera of measured noise ``noise_px``: ``max(floor_px, sigmas · noise_px)``.
+def margin_for(noise_px: float, floor_px: float, sigmas: float = DEFAULT_SIGMAS, base_px: float = DEFAULT_BASE_PX) -> float:
+    """The pixel safety margin for a camera of measured noise ``noise_px``: ``max(floor_px, base_px + sigmas · noise_px)``.
 
-    A NaN noise (not measured) gives ``floor_px``. Raises ValueError for a negative floor or multiple.
+    A NaN noise (not measured) gives ``floor_px``. Raises ValueError for a negative floor, base or multiple.
     """
-    if not (floor_px >= 0 and sigmas >= 0):
-        raise ValueError(f"margin_for needs floor_px >= 0 and sigmas >= 0, got {floor_px}, {sigmas}")
+    if not (floor_px >= 0 and sigmas >= 0 and base_px >= 0):
+        raise ValueError(f"margin_for needs floor_px, sigmas and base_px >= 0, got {floor_px}, {sigmas}, {base_px}")
     if not np.isfinite(noise_px):
         return float(floor_px)
-    return float(max(floor_px, sigmas * noise_px))
+    return float(max(floor_px, base_px + sigmas * noise_px))
 
 
-__all__ = ["DEFAULT_SIGMAS", "margin_for", "repeat_noise"]
+__all__ = ["DEFAULT_BASE_PX", "DEFAULT_SIGMAS", "margin_for", "repeat_noise"]
