@@ -1,4 +1,4 @@
-"""Execution against camera noise: success, OCCLUSION and TIMEOUT rates, planned and direct, on the flagship.
+"""Execution against camera noise: success, OCCLUSION, TIMEOUT and INACCURATE rates, planned and direct, on the flagship.
 
 For each (outlier ratio, noise) cell: ``--seeds`` plans (``vmrrt.plan`` with seed s; the margin follows
 the measured noise, ``vmrrt.model_free.margin``), each executed ``--rollouts`` times in one batched call
@@ -35,7 +35,7 @@ from vmrrt.world.grade import Outcome  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")
-SHOWN = ("SUCCESS", "OCCLUSION", "TIMEOUT")
+SHOWN = ("SUCCESS", "OCCLUSION", "TIMEOUT", "INACCURATE")
 
 
 def cell(noise: float, outliers: float, seeds: int, rollouts: int, horizon: int) -> list[dict]:
@@ -83,7 +83,7 @@ def summarise(rows: list[dict]) -> list[dict]:
 def figure(summary: list[dict], path: str) -> None:
     ratios = sorted({s["outlier_ratio"] for s in summary})
     fig, axes = plt.subplots(1, len(ratios), figsize=(4.2 * len(ratios), 3.6), sharey=True, squeeze=False)
-    colors = dict(SUCCESS="tab:green", OCCLUSION="tab:red", TIMEOUT="tab:orange")
+    colors = dict(SUCCESS="tab:green", OCCLUSION="tab:red", TIMEOUT="tab:orange", INACCURATE="tab:purple")
     for ax, ratio in zip(axes[0], ratios):
         for mode, ls in (("planned", "-"), ("direct", "--")):
             sel = sorted((s for s in summary if s["mode"] == mode and s["outlier_ratio"] == ratio), key=lambda s: s["noise_px"])
@@ -108,7 +108,12 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=DEFAULT_HORIZON)
     ap.add_argument("--out", default=os.path.join(ROOT, "experiments", "results", "noise_curve.json"))
     ap.add_argument("--fig", default=os.path.join(ROOT, "docs", "noise_curve.png"))
+    ap.add_argument("--replot", action="store_true", help="only redraw the figure from --out")
     a = ap.parse_args()
+    if a.replot:
+        with open(a.out) as fh:
+            figure(json.load(fh)["summary"], a.fig)
+        return
     t0, rows = time.time(), []
     device = dict(platform=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
                   jax=jax.__version__, devices=[str(d) for d in jax.devices()])
