@@ -55,20 +55,21 @@ def host_rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizo
     for t in range(horizon):
         q = np.asarray(state.q)
         if rec and int(state.stop) != Stop.RUNNING:  # stopped before step t: frozen, no frame taken
-            rec.append((q,) + rec[-1][1:5] + (True,))
+            rec.append((q,) + rec[-1][1:6] + (True,))
             continue
         y = np.asarray(observer(jax.random.fold_in(key, t), q[None]), np.float32)
         if y.shape != (1, spec.ny):
             raise ValueError(f"the observer returned readings of shape {y.shape} for one configuration, expected (1, {spec.ny})")
-        state_new, (s, trusted, wp, e_max, done) = run(plan_s, plan_J, n_wp, state, jnp.asarray(y[0]), plan_q)
+        state_new, (s, trusted, wp, e_max, noise, done) = run(plan_s, plan_J, n_wp, state, jnp.asarray(y[0]), plan_q)
         if first < 0 and not bool(done) and int(jnp.sum(trusted)) < settings.min_points:
             first = t
-        rec.append((q, np.asarray(s), np.asarray(trusted), int(wp), float(e_max), bool(done)))
+        rec.append((q, np.asarray(s), np.asarray(trusted), int(wp), float(e_max), np.asarray(noise), bool(done)))
         state = state_new
-    qs, s, trusted, wp, err, done = (np.stack([r[i] for r in rec]) for i in range(6))
-    trace = Trace(q=np.concatenate([qs, np.asarray(state.q)[None]]), s=s, trusted=trusted, wp=wp, error=err, done=done)
+    qs, s, trusted, wp, err, noise, done = (np.stack([r[i] for r in rec]) for i in range(7))
+    trace = Trace(q=np.concatenate([qs, np.asarray(state.q)[None]]), s=s, trusted=trusted, wp=wp, error=err, noise=noise,
+                  done=done)
     return Rollout(q=np.asarray(state.q), stop=np.asarray(state.stop), steps=np.asarray(state.steps),
-                   wp=np.asarray(state.wp), first_short=np.asarray(first), trace=trace)
+                   wp=np.asarray(state.wp), first_short=np.asarray(first), noise=np.asarray(state.noise), trace=trace)
 
 
 __all__ = ["host_rollout"]
