@@ -3,7 +3,8 @@
 The public API, in one screen. Two sides: ``vmrrt.model_free`` (memory, estimators, validity,
 planner, servo) sees only an observer ``(key, q) -> y`` and the model-free ``Spec``; ``vmrrt.world``
 (``World``, ``load_scene``, ``scenegen``, grading) simulates the camera and grades results.
-``vmrrt.app`` joins them (``plan`` on a scene, ``run``, the CLI, the demo).
+``vmrrt.app`` joins them (``plan`` on a scene, ``run``, ``sweep`` into an OMPL benchmark database,
+``report``, the CLI, the demo).
 """
 
 import ctypes.util as _ctypes_util
@@ -26,6 +27,8 @@ from vmrrt.model_free.servo import ServoSettings, Stop
 from vmrrt.world.grade import Outcome
 from vmrrt.app.simulate import plan, plan_batch
 from vmrrt.app.run import RunResult, run
+from vmrrt.app.driver import sweep
+from vmrrt.app.report import report
 
 __all__ = [
     "Observation", "Observer", "Reason", "Spec",
@@ -33,5 +36,5 @@ __all__ = [
     "Memory", "Estimate", "estimate_jacobians", "broyden", "explore",
     "check_points", "check_edges",
     "Plan", "PlannerSettings", "plan", "plan_with", "plan_batch", "plan_batch_with",
-    "ServoSettings", "Stop", "Outcome", "RunResult", "run",
+    "ServoSettings", "Stop", "Outcome", "RunResult", "run", "sweep", "report",
 ]

@@ -1,4 +1,4 @@
-"""The ``vmrrt`` command: ``demo``, ``scene``, ``plan`` and ``run``.
+"""The ``vmrrt`` command: ``demo``, ``scene``, ``plan``, ``run``, ``sweep`` and ``report``.
 
 Bad arguments and bad scenes end with a one-line error and exit status 2, never a traceback.
 """
@@ -77,6 +77,15 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--rollouts", type=_positive_int, default=1)
     r.add_argument("--direct", action="store_true", help="servo straight to the goal image, no plan")
     r.add_argument("--plan", metavar="PLAN.npz", help="execute a saved plan")
+    w = sub.add_parser("sweep", help="run (or resume) a sweep file into an OMPL benchmark database")
+    w.add_argument("file", help="the sweep's TOML file, e.g. experiments/outliers.toml")
+    w.add_argument("--db", metavar="PATH", help="SQLite database (default results/<name>.db)")
+    w.add_argument("--executor", choices=("local", "process", "ray"), default="local")
+    w.add_argument("--address", metavar="ADDR", help="a Ray cluster's address (default: start a local Ray)")
+    w.add_argument("--workers", type=_positive_int, default=None, help="processes or Ray CPUs (default: all cores)")
+    t = sub.add_parser("report", help="Markdown and CSV tables and PNG figures from a sweep database")
+    t.add_argument("db")
+    t.add_argument("--out", metavar="DIR", help="default: <db>-report/ beside the database")
     return parser
 
 
@@ -142,12 +151,32 @@ def _cmd_run(args) -> None:
     _emit(d, args.json)
 
 
+def _cmd_sweep(args) -> None:
+    from vmrrt.app.driver import sweep
+    from vmrrt.app.executors import use_compilation_cache
+    from vmrrt.app.sweep import load_sweep
+
+    spec = load_sweep(args.file)  # the whole file is checked before anything runs
+    use_compilation_cache()
+    s = sweep(spec, args.db, executor=args.executor, workers=args.workers, address=args.address)
+    print(f"{s.db}: {s.ran} trials run ({s.failed} failed), {s.skipped} already stored, {s.trials} in the sweep, "
+          f"{s.seconds:.0f} s")
+
+
+def _cmd_report(args) -> None:
+    from vmrrt.app.report import report
+
+    r = report(args.db, args.out)
+    print("\n".join(r["files"]))
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     from vmrrt.world.scene import SceneError
 
     try:
-        {"demo": _cmd_demo, "scene": _cmd_scene, "plan": _cmd_plan, "run": _cmd_run}[args.command](args)
+        {"demo": _cmd_demo, "scene": _cmd_scene, "plan": _cmd_plan, "run": _cmd_run, "sweep": _cmd_sweep,
+         "report": _cmd_report}[args.command](args)
     except (SceneError, ValueError, FileNotFoundError, OSError) as e:
         print(f"vmrrt: error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,33 @@
+<mujoco model="wam_variant">
+  <include file="wam.xml"/>
+  <worldbody>
+    <light name="sun" pos="0.5 0 3" dir="0 0 -1" directional="true"/>
+    <geom name="floor" type="plane" size="3 3 0.1" material="floor_mat" class="env"/>
+    <body name="target" pos="1.58451 -0.03390 0.62462" quat="0.999913 0.000000 0.000000 -0.013192">
+      <geom name="target_plate" type="box" size="0.005 0.14 0.11" material="target_mat" class="env"/>
+      <site name="target_0" pos="-0.005 0.08 0.06"/>
+      <geom class="marker" pos="-0.005 0.08 0.06" material="marker_mat"/>
+      <site name="target_1" pos="-0.005 -0.09 0.07"/>
+      <geom class="marker" pos="-0.005 -0.09 0.07" material="marker_mat"/>
+      <site name="target_2" pos="-0.005 -0.07 -0.06"/>
+      <geom class="marker" pos="-0.005 -0.07 -0.06" material="marker_mat"/>
+      <site name="target_3" pos="-0.005 0.06 -0.08"/>
+      <geom class="marker" pos="-0.005 0.06 -0.08" material="marker_mat"/>
+    </body>
+    <body name="obstacle" pos="0.89236 -0.03349 0.78341">
+      <geom name="obstacle_box" type="box" size="0.01175 0.02342 0.01911" material="obstacle_mat" class="env"/>
+      <site name="obstacle_0" pos="-0.01175 -0.02342 -0.01911"/>
+      <site name="obstacle_1" pos="0.01175 -0.02342 -0.01911"/>
+      <site name="obstacle_2" pos="-0.01175 0.02342 -0.01911"/>
+      <site name="obstacle_3" pos="0.01175 0.02342 -0.01911"/>
+      <site name="obstacle_4" pos="-0.01175 -0.02342 0.01911"/>
+      <site name="obstacle_5" pos="0.01175 -0.02342 0.01911"/>
+      <site name="obstacle_6" pos="-0.01175 0.02342 0.01911"/>
+      <site name="obstacle_7" pos="0.01175 0.02342 0.01911"/>
+    </body>
+  </worldbody>
+  <keyframe>
+    <key name="start" qpos="0.253418 0.413193 -0.181793 1.385270"/>
+    <key name="goal" qpos="-0.494955 0.413193 0.416705 1.385270"/>
+  </keyframe>
+</mujoco>

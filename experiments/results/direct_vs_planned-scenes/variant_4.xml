@@ -1,0 +1,33 @@
+<mujoco model="wam_variant">
+  <include file="wam.xml"/>
+  <worldbody>
+    <light name="sun" pos="0.5 0 3" dir="0 0 -1" directional="true"/>
+    <geom name="floor" type="plane" size="3 3 0.1" material="floor_mat" class="env"/>
+    <body name="target" pos="1.59431 0.00113 0.65810" quat="0.999122 0.000000 0.000000 -0.041904">
+      <geom name="target_plate" type="box" size="0.005 0.14 0.11" material="target_mat" class="env"/>
+      <site name="target_0" pos="-0.005 0.08 0.06"/>
+      <geom class="marker" pos="-0.005 0.08 0.06" material="marker_mat"/>
+      <site name="target_1" pos="-0.005 -0.09 0.07"/>
+      <geom class="marker" pos="-0.005 -0.09 0.07" material="marker_mat"/>
+      <site name="target_2" pos="-0.005 -0.07 -0.06"/>
+      <geom class="marker" pos="-0.005 -0.07 -0.06" material="marker_mat"/>
+      <site name="target_3" pos="-0.005 0.06 -0.08"/>
+      <geom class="marker" pos="-0.005 0.06 -0.08" material="marker_mat"/>
+    </body>
+    <body name="obstacle" pos="0.89762 -0.00015 0.80751">
+      <geom name="obstacle_box" type="box" size="0.00979 0.02423 0.02281" material="obstacle_mat" class="env"/>
+      <site name="obstacle_0" pos="-0.00979 -0.02423 -0.02281"/>
+      <site name="obstacle_1" pos="0.00979 -0.02423 -0.02281"/>
+      <site name="obstacle_2" pos="-0.00979 0.02423 -0.02281"/>
+      <site name="obstacle_3" pos="0.00979 0.02423 -0.02281"/>
+      <site name="obstacle_4" pos="-0.00979 -0.02423 0.02281"/>
+      <site name="obstacle_5" pos="0.00979 -0.02423 0.02281"/>
+      <site name="obstacle_6" pos="-0.00979 0.02423 0.02281"/>
+      <site name="obstacle_7" pos="0.00979 0.02423 0.02281"/>
+    </body>
+  </worldbody>
+  <keyframe>
+    <key name="start" qpos="0.396177 0.352808 -0.307831 1.423333"/>
+    <key name="goal" qpos="-0.386872 0.352808 0.298777 1.423333"/>
+  </keyframe>
+</mujoco>

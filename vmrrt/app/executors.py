@@ -1,0 +1,105 @@
+"""Executors: where groups of trials run. Each hands out the given groups unchanged and yields each
+group's rows as it finishes, so rows are the same on every executor (timing fields aside).
+
+* ``local``: in this process, one group after the other (a group is one batched call).
+* ``process``: a spawn-based pool over the CPU cores (``workers``, default ``os.cpu_count()``).
+* ``ray``: Ray tasks with retries (``max_retries``: a lost worker's group runs again), gathered by the
+  driver with ``ray.wait``; ``address=None`` starts a local Ray (``num_cpus=workers``). Optional extra
+  ``vmrrt[ray]``.
+
+Workers outside this process use JAX's persistent compilation cache (``compilation_cache_dir``), so a
+kernel compiled by one worker, or by an earlier sweep, is loaded, not compiled again.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+from vmrrt.app.trials import run_group
+
+EXECUTORS = ("local", "process", "ray")
+RAY_RETRIES = 3
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def compilation_cache_dir() -> str:
+    """``$VMRRT_COMPILATION_CACHE``, else ``~/.cache/vmrrt/jax``."""
+    return os.environ.get("VMRRT_COMPILATION_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "vmrrt", "jax")
+
+
+def use_compilation_cache(path: str | None = None) -> None:
+    """Turns on JAX's persistent compilation cache in this process (kernels compiling for over 1 s)."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path or compilation_cache_dir())
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _worker_group(group, cache: str):
+    use_compilation_cache(cache)
+    return run_group(group)
+
+
+def local(groups) -> Iterator[list]:
+    for g in groups:
+        yield run_group(g)
+
+
+def process(groups, workers: int | None = None) -> Iterator[list]:
+    groups = list(groups)
+    if not groups:
+        return
+    n = max(1, min(int(workers or os.cpu_count() or 1), len(groups)))
+    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
+        pending = {pool.submit(_worker_group, g, compilation_cache_dir()) for g in groups}
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                yield f.result()
+
+
+def ray_tasks(groups, workers: int | None = None, address: str | None = None) -> Iterator[list]:
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("the ray executor needs Ray: pip install 'vmrrt[ray]'") from None
+    groups = list(groups)
+    if not groups:
+        return
+    started = not ray.is_initialized()
+    if started:
+        path = os.pathsep.join(p for p in (_ROOT, os.environ.get("PYTHONPATH")) if p)
+        env = {"PYTHONPATH": path, "VMRRT_COMPILATION_CACHE": compilation_cache_dir()}
+        kw = dict(num_cpus=int(workers)) if workers and address is None else {}
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env}, **kw)
+    try:
+        task = ray.remote(max_retries=RAY_RETRIES, num_cpus=1)(_worker_group)
+        pending = [task.remote(g, compilation_cache_dir()) for g in groups]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                yield ray.get(ref)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def execute(groups, executor: str = "local", workers: int | None = None, address: str | None = None) -> Iterator[list]:
+    """Runs ``groups`` on an executor; yields each group's [(trial id, row), ...] as it finishes."""
+    if executor == "local":
+        if address is not None:
+            raise ValueError("--address is for the ray executor")
+        return local(groups)
+    if executor == "process":
+        if address is not None:
+            raise ValueError("--address is for the ray executor")
+        return process(groups, workers)
+    if executor == "ray":
+        return ray_tasks(groups, workers, address)
+    raise ValueError(f"unknown executor {executor!r}; expected one of {', '.join(EXECUTORS)}")
+
+
+__all__ = ["EXECUTORS", "compilation_cache_dir", "execute", "local", "process", "ray_tasks", "use_compilation_cache"]
