@@ -83,6 +83,8 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--executor", choices=("local", "process", "ray"), default="local")
     w.add_argument("--address", metavar="ADDR", help="a Ray cluster's address (default: start a local Ray)")
     w.add_argument("--workers", type=_positive_int, default=None, help="processes or Ray CPUs (default: all cores)")
+    w.add_argument("--seeds", type=_positive_int, default=None, metavar="N",
+                   help="run only the file's first N seeds (a reduced sweep; rerun without it to complete it)")
     t = sub.add_parser("report", help="Markdown and CSV tables and PNG figures from a sweep database")
     t.add_argument("db")
     t.add_argument("--out", metavar="DIR", help="default: <db>-report/ beside the database")
@@ -157,6 +159,8 @@ def _cmd_sweep(args) -> None:
     from vmrrt.app.sweep import load_sweep
 
     spec = load_sweep(args.file)  # the whole file is checked before anything runs
+    if args.seeds is not None:
+        spec = spec.first_seeds(args.seeds)
     use_compilation_cache()
     s = sweep(spec, args.db, executor=args.executor, workers=args.workers, address=args.address)
     print(f"{s.db}: {s.ran} trials run ({s.failed} failed), {s.skipped} already stored, {s.trials} in the sweep, "

@@ -132,8 +132,8 @@ class Database:
         self.conn = sqlite3.connect(self.path, isolation_level=None)  # transactions are explicit
         self.conn.execute("PRAGMA foreign_keys = ON")
         self.conn.execute("PRAGMA synchronous = FULL")
+        self.conn.executescript("BEGIN IMMEDIATE;" + _SCHEMA + "COMMIT;")  # executescript runs its own transaction
         with self.transaction():
-            self.conn.executescript("SAVEPOINT schema;" + _SCHEMA + "RELEASE schema;")
             for name, members in (("status", Status), ("outcome", Outcome)):
                 self.conn.executemany("INSERT OR IGNORE INTO enums VALUES (?, ?, ?)",
                                       [(name, int(m), m.name.replace("_", " ").lower()) for m in members])

@@ -131,6 +131,10 @@ class Sweep:
     group: int
     time_limit: float
 
+    def first_seeds(self, n: int) -> "Sweep":
+        """The same sweep on its first ``n`` seeds (the same trial ids: the rest can be run later)."""
+        return dataclasses.replace(self, seeds=self.seeds[: int(n)])
+
     def parameter_names(self) -> tuple:
         """The experiments' parameter columns: the grid axes without the estimator."""
         return tuple(k for k, _ in self.grid if k != "estimator")

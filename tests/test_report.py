@@ -1,0 +1,88 @@
+"""``vmrrt report``: its statistics equal a hand-computed example; tables and figures are written."""
+
+import csv
+import math
+
+import pytest
+
+from conftest import FLAGSHIP
+from vmrrt.app import cli
+from vmrrt.app.db import RUN_NAMES, Database
+from vmrrt.app.report import report, wilson
+from vmrrt.app.sweep import load_sweep
+
+SWEEP = f"""
+name = "hand"
+scenes = ["{FLAGSHIP}"]
+seeds = 4
+run = "plan+execute"
+[grid]
+margin_px = [10.0, 20.0]
+"""
+
+# margin 10 px, four trials: (solved, time, jacobian error, correct, violations, rollouts, success fraction)
+HAND = [(1, 1.0, 0.1, 1, 0, 2, 1.0), (1, 2.0, 0.2, 1, 0, 2, 0.5), (1, 4.0, 0.4, 0, 2, 1, 0.0),
+        (0, 9.0, None, None, None, 0, None)]
+OTHER = [(1, 3.0, 0.3, 1, 0, 1, 1.0), (0, 5.0, None, None, None, 0, None), (0, 5.0, None, None, None, 0, None),
+         (1, 1.0, 0.3, 1, 0, 1, 1.0)]
+
+
+def _row(seed, solved, t, jerr, correct, viol, executed, success):
+    row = dict.fromkeys(RUN_NAMES)
+    row.update(seed=seed, solved=solved, time=t, jacobian_error=jerr, correct_solution=correct,
+               gt_violation_count=viol, executed=executed, execution_success=success, status=6 if solved else 4,
+               wall_time=t)
+    return row
+
+
+@pytest.fixture
+def hand_db(tmp_path):
+    spec = tmp_path / "hand.toml"
+    spec.write_text(SWEEP)
+    sw = load_sweep(spec)
+    trials = sw.trials()
+    db = tmp_path / "hand.db"
+    with Database(db) as store:
+        exps, planners = store.prepare(sw, trials)
+        for t in trials:
+            values = (HAND if t.params == (("margin_px", 10.0),) else OTHER)[t.seed]
+            assert store.write(t.id, exps[t.cell], planners[(t.planner, t.estimator)], _row(t.seed, *values))
+    return db
+
+
+def test_wilson_against_tables():
+    # 3 of 4 and 3 of 5 at 95 %: [0.3006, 0.9544] and [0.2307, 0.8824] (Wilson 1927; e.g. Newcombe 1998, method 3)
+    assert wilson(3, 4) == pytest.approx((0.3006, 0.9544), abs=1e-4)
+    assert wilson(3, 5) == pytest.approx((0.2307, 0.8824), abs=1e-4)
+    assert wilson(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert all(math.isnan(v) for v in wilson(0, 0))
+
+
+def test_report_statistics_equal_the_hand_computed_example(hand_db, tmp_path):
+    out = tmp_path / "rep"
+    r = report(hand_db, str(out))
+    s = next(x for x in r["stats"] if x["margin_px"] == 10.0)
+    assert s["planner"] == "vmrrt_tukey" and s["experiment"] == "wam_occlusion" and s["trials"] == 4
+    assert s["solved"] == 3 and s["success"] == 0.75
+    assert (s["success_lo"], s["success_hi"]) == pytest.approx((0.3006, 0.9544), abs=1e-4)
+    # plan time over the solved trials 1, 2, 4 s: median 2, quartiles (linear) 1.5 and 3
+    assert (s["time_median"], s["time_q1"], s["time_q3"]) == pytest.approx((2.0, 1.5, 3.0))
+    assert (s["jacobian_error_median"], s["jacobian_error_q1"], s["jacobian_error_q3"]) == pytest.approx((0.2, 0.15, 0.3))
+    assert s["correct"] == pytest.approx(2 / 3) and s["violations"] == 2
+    # rollouts 2 + 2 + 1 with successes 2 + 1 + 0: 3 of 5
+    assert s["executed"] == 5 and s["execution_success"] == pytest.approx(0.6)
+    assert (s["execution_lo"], s["execution_hi"]) == pytest.approx((0.2307, 0.8824), abs=1e-4)
+    names = {p.rsplit("/", 1)[-1] for p in r["files"]}
+    assert {"report.md", "report.csv", "margin_px.png"} <= names
+    with open(out / "report.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 and float(rows[0]["time_median"]) == 2.0
+    md = (out / "report.md").read_text()
+    assert "| vmrrt_tukey | wam_occlusion | 10 | 4 | 75% [0.301, 0.954] | 2 [1.5, 3] |" in md
+
+
+def test_report_command(hand_db, tmp_path, capsys):
+    assert cli.main(["report", str(hand_db), "--out", str(tmp_path / "o")]) == 0
+    assert "report.md" in capsys.readouterr().out
+    assert cli.main(["report", str(tmp_path / "none.db")]) == 2
+    assert "no database" in capsys.readouterr().err

@@ -1,0 +1,175 @@
+"""Sweeps end to end: the three executors give the same rows, Planner Arena's loader opens the
+database, and a sweep killed with SIGKILL at random moments resumes to exactly the rows of an
+uninterrupted run.
+
+The sweep is small and real: OMPL's RRTConnect checking ground truth (``ompl-oracle``) on the
+flagship, 3 seeds x 2 safety margins, stopping on a count of validity checks (reproducible). Budget:
+about 1-2 minutes on 2 cores, most of it the fresh worker processes' imports and compilations.
+"""
+
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import FLAGSHIP
+from vmrrt.app.db import RUN_NAMES, TIMING_COLUMNS, Database
+from vmrrt.app.driver import sweep
+from vmrrt.app.sweep import load_sweep
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+SWEEP = f"""
+name = "oracle-tiny"
+scenes = ["{FLAGSHIP}"]
+seeds = 3
+run = "plan"
+planners = ["ompl-oracle"]
+group = 2
+time_limit = 120.0
+[grid]
+margin_px = [10.0, 14.0]
+[settings]
+max_rounds = 20
+"""
+KILLS = 12
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (ROOT, env.get("PYTHONPATH")) if p)
+    return env
+
+
+def _stable(rows: dict) -> dict:
+    return {tid: {k: v for k, v in r.items() if k not in TIMING_COLUMNS} for tid, r in rows.items()}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted local sweep: (sweep file, database, rows)."""
+    d = tmp_path_factory.mktemp("sweep")
+    spec = d / "oracle.toml"
+    spec.write_text(SWEEP)
+    db = d / "local.db"
+    s = sweep(str(spec), str(db), executor="local", progress=None)
+    assert s.trials == 6 and s.ran == 6 and s.skipped == 0
+    with Database(db) as store:
+        rows = store.rows()
+    return spec, db, rows
+
+
+def test_local_rows_are_real(reference):
+    _, _, rows = reference
+    assert len(rows) == 6
+    for r in rows.values():
+        assert set(RUN_NAMES) <= set(r)
+        assert r["solved"] == 1 and r["correct_solution"] == 1 and r["gt_violations"] == ""  # the oracle's paths
+        assert r["collision_checks"] > 0 and r["time"] > 0 and r["planner"] == "ompl-oracle"
+    assert {r["margin_px"] for r in rows.values()} == {10.0, 14.0}
+    assert sorted(r["seed"] for r in rows.values()) == [0, 0, 1, 1, 2, 2]
+
+
+def test_rerun_skips_everything(reference):
+    spec, db, rows = reference
+    s = sweep(str(spec), str(db), progress=None)
+    assert s.ran == 0 and s.skipped == 6
+    with Database(db) as store:
+        assert store.rows() == rows
+
+
+@pytest.mark.parametrize("executor", ["process", "ray"])
+def test_executors_give_the_same_rows(reference, tmp_path, executor):
+    spec, _, rows = reference
+    db = tmp_path / f"{executor}.db"
+    s = sweep(str(spec), str(db), executor=executor, workers=2, progress=None)
+    assert s.ran == 6
+    with Database(db) as store:
+        assert _stable(store.rows()) == _stable(rows)
+
+
+def test_planner_arena_loader_opens_the_database(reference):
+    from plannerarena.database import load_database
+
+    _, db, _ = reference
+    data = load_database(str(db))
+    assert data["problem_names"] == ["wam_occlusion"]
+    assert data["parameters"] == ["margin px"]  # Planner Arena shows names with spaces
+    assert set(data["planner_configs"]["planner"].to_list()) == {"ompl-oracle"}
+    for attr in ("time", "solved", "status", "seed", "correct solution", "collision checks", "gt violations"):
+        assert attr in data["attributes"]
+    assert data["runs"].height == 6
+    assert set(data["enums"]["name"].cast(str).to_list()) == {"status", "outcome"}
+
+
+def _integrity(db) -> dict:
+    conn = sqlite3.connect(db)
+    try:
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        runs = conn.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+        trials = conn.execute("SELECT COUNT(*), COUNT(DISTINCT trial), COUNT(DISTINCT runid) FROM vmrrt_trials").fetchone()
+        orphans = conn.execute("SELECT COUNT(*) FROM runs WHERE id NOT IN (SELECT runid FROM vmrrt_trials)").fetchone()[0]
+        return dict(runs=runs, trials=trials, orphans=orphans)
+    finally:
+        conn.close()
+
+
+def test_sigkill_at_random_moments_then_resume(reference, tmp_path):
+    """The driver, killed >= 10 times (some inside a write transaction), then resumed: exact rows."""
+    spec, ref_db, rows = reference
+    db = tmp_path / "killed.db"
+    rng = random.Random(17)
+    kills = inside = 0
+    while True:
+        child = subprocess.Popen([sys.executable, os.path.join(HERE, "sweep_replay.py"), str(spec), str(db), str(ref_db)],
+                                 stdout=subprocess.PIPE, text=True, env=_env())
+        assert child.stdout.readline().strip() == "ready"
+        if kills < KILLS:
+            time.sleep(rng.uniform(0.0, 0.25))
+            if child.poll() is None:
+                child.send_signal(signal.SIGKILL)
+                child.wait()
+                kills += 1
+                inside += os.path.exists(str(db) + "-journal") and os.path.getsize(str(db) + "-journal") > 0
+                if os.path.exists(db):
+                    c = _integrity(db)
+                    assert c["orphans"] == 0 and c["trials"][0] == c["trials"][1] == c["trials"][2] == c["runs"]
+                continue
+        out, _ = child.communicate(timeout=120)
+        assert child.returncode == 0 and "done" in out
+        break
+    assert kills >= 10, kills
+    assert inside >= 1, "no kill landed inside a write transaction"
+    c = _integrity(db)
+    assert c["runs"] == 6 and c["trials"] == (6, 6, 6) and c["orphans"] == 0
+    with Database(db) as store:
+        assert store.rows() == rows  # every column, the replayed timings included
+
+
+def test_sigkill_of_the_real_command_then_resume(reference, tmp_path):
+    """``vmrrt sweep`` itself (local executor) killed once after its first stored trial, then resumed."""
+    spec, _, rows = reference
+    db = tmp_path / "real.db"
+    cmd = [sys.executable, "-m", "vmrrt", "sweep", str(spec), "--db", str(db)]
+    child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
+    deadline = time.time() + 300
+    while time.time() < deadline and child.poll() is None:
+        if os.path.exists(db) and _integrity(db)["runs"] >= 1:
+            break
+        time.sleep(0.05)
+    time.sleep(random.Random(3).uniform(0.0, 0.5))
+    assert child.poll() is None, "the sweep finished before it could be killed"
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    c = _integrity(db)
+    assert 1 <= c["runs"] < 6 and c["orphans"] == 0
+    r = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"{6 - c['runs']} trials run" in r.stdout
+    with Database(db) as store:
+        assert _stable(store.rows()) == _stable(rows)
