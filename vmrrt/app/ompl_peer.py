@@ -15,8 +15,9 @@
 
 Both seed OMPL's random generators from the trial's seed and stop after ``max_rounds * batch``
 validity queries (vmrrt's sample budget) or ``time_limit`` seconds, whichever comes first (a run that
-stops on the count is reproducible); the path is simplified by OMPL's ``PathSimplifier`` within
-``SIMPLIFY_CHECKS`` queries and interpolated to steps of at most ``settings.step``.
+stops on the count is reproducible); the path is simplified by OMPL's ``PathSimplifier``
+(``reduceVertices`` then ``collapseCloseVertices``, ``SIMPLIFY_STEPS`` steps each, one motion check a
+step: a bounded, reproducible cost) and each segment cut into steps of at most ``settings.step``.
 
 References:
   I. A. Sucan, M. Moll, L. E. Kavraki, *The Open Motion Planning Library*, IEEE RAM 2012;
@@ -25,6 +26,7 @@ References:
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -41,8 +43,8 @@ from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.validity import check_edges, check_points
 
 PEERS = ("ompl-rrtconnect", "ompl-oracle")
-SIMPLIFY_CHECKS = 200  # validity queries of OMPL's path simplification (a count: reproducible) ...
-SIMPLIFY_S = 10.0  # ... or seconds, whichever comes first
+SIMPLIFY_STEPS = 100  # steps of each of OMPL's two vertex-removing simplifications
+CHUNK = 64  # ground-truth checks of several states run in batches padded to CHUNK (one compiled shape)
 
 
 def _ompl():
@@ -84,6 +86,15 @@ class ModelFreeValidity:
         st = self.st
         if np.linalg.norm(qb - qa) > st.shortcut_max:  # linear predictions hold over short edges only
             return False
+        return self._edge(qa, qb)
+
+    def warm(self, qa: np.ndarray, qb: np.ndarray) -> None:
+        """Compiles the state and edge checks (not counted)."""
+        self._points(qa[None])
+        self._edge(qa, qb)
+
+    def _edge(self, qa: np.ndarray, qb: np.ndarray) -> bool:
+        st = self.st
         y, J, ok = self.predict(np.stack([qa, qb]))
         if not (ok.all() and np.all(np.isfinite(y[:, : self.spec.ns]))):
             return False
@@ -92,8 +103,16 @@ class ModelFreeValidity:
         return bool(np.asarray(ev.valid)[0])
 
     def waypoints(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        y, J, _ = self.predict(q)
-        return y, J
+        """Predicted readings and Jacobians of a path (K, nq): (K, ny), (K, ny, nq)."""
+        y, J, _ = self.predict(pad_rows(q))
+        return y[: len(q)], J[: len(q)]
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _clearance(y: jax.Array, ntarget: int) -> jax.Array:
+    """Signed image distance between the target and obstacle hulls of readings (B, ny) -> (B,), px."""
+    pts = y.reshape(len(y), -1, 2)
+    return jax.vmap(signed_distance)(pts[:, :ntarget], pts[:, ntarget:])
 
 
 class OracleValidity:
@@ -103,12 +122,20 @@ class OracleValidity:
         self.world, self.st, self.spec = world, settings, world.spec
         self.checks = 0
         nt = self.spec.ntarget
-        hull = lambda y: signed_distance(y.reshape(-1, 2)[:nt], y.reshape(-1, 2)[nt:])  # noqa: E731
-        self._clearance = jax.jit(jax.vmap(hull)) if self.spec.nobstacle else (lambda y: np.full(len(y), np.inf))
+        self._clearance = (lambda y: _clearance(y, nt)) if self.spec.nobstacle else (lambda y: np.full(len(y), np.inf))
 
     def _points(self, q: np.ndarray) -> np.ndarray:
-        spec, st = self.spec, self.st
+        """Valid flags of states (B, nq) -> (B,); one state alone, more in batches padded to ``CHUNK`` (two
+        compiled shapes)."""
         q = np.asarray(q, np.float32)
+        if len(q) > CHUNK:
+            return np.concatenate([self._points(q[i:i + CHUNK]) for i in range(0, len(q), CHUNK)])
+        n = len(q)
+        size = 1 if n == 1 else CHUNK
+        return self._points_padded(np.concatenate([q, np.repeat(q[-1:], size - n, axis=0)]))[:n]
+
+    def _points_padded(self, q: np.ndarray) -> np.ndarray:
+        spec, st = self.spec, self.st
         y = np.asarray(self.world.features(q))
         s = y[:, : spec.ns].reshape(len(q), spec.ntarget, 2)
         with np.errstate(invalid="ignore"):
@@ -133,18 +160,42 @@ class OracleValidity:
         t = np.linspace(0.0, 1.0, n)[:, None]
         return bool(self._points(qa + t * (qb - qa)).all())
 
+    def warm(self, qa: np.ndarray, qb: np.ndarray) -> None:
+        """Compiles the state and edge checks (not counted)."""
+        self._points(qa[None])
+        self._points(np.stack([qa, qb]))
+
     def waypoints(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        q = np.asarray(q, np.float32)
-        return np.asarray(self.world.features(q)), np.asarray(self.world.jacobian(q))
+        """True readings and Jacobians of a path (K, nq): (K, ny), (K, ny, nq)."""
+        qp = pad_rows(np.asarray(q, np.float32))
+        return np.asarray(self.world.features(qp))[: len(q)], np.asarray(self.world.jacobian(qp))[: len(q)]
+
+
+def interpolate(q: np.ndarray, step: float) -> np.ndarray:
+    """A path's states (K, nq) with each segment cut into equal steps of at most ``step`` -> (K', nq)."""
+    out = [q[:1]]
+    for a, b in zip(q[:-1], q[1:]):
+        n = max(1, int(math.ceil(np.linalg.norm(b - a) / step * (1 - 1e-9))))
+        out.append(a + np.arange(1, n + 1)[:, None] / n * (b - a))
+    return np.concatenate(out).astype(np.float32)
 
 
 def _edge_margins(spec, q, y, J, st) -> tuple[np.ndarray, np.ndarray]:
     if len(q) < 2:
         return np.zeros(0, np.float32), np.zeros(0, np.float32)
     y = np.where(np.isfinite(y), y, np.nan)
-    ev = check_edges(spec, q[:-1], y[:-1], J[:-1], q[1:], y[1:], J[1:], L=st.L, margin_px=st.margin_px,
-                     margin_rad=st.margin_rad, min_singular=st.min_singular)
-    return np.asarray(ev.fov_margin, np.float32), np.asarray(ev.occlusion_margin, np.float32)
+    n = len(q) - 1
+    a = [pad_rows(np.asarray(x[:-1])) for x in (q, y, J)]
+    b = [pad_rows(np.asarray(x[1:])) for x in (q, y, J)]
+    ev = check_edges(spec, *a, *b, L=st.L, margin_px=st.margin_px, margin_rad=st.margin_rad,
+                     min_singular=st.min_singular)
+    return np.asarray(ev.fov_margin, np.float32)[:n], np.asarray(ev.occlusion_margin, np.float32)[:n]
+
+
+def pad_rows(x: np.ndarray) -> np.ndarray:
+    """``x`` (n, ...) padded with copies of its last row to a multiple of ``CHUNK`` rows (few compiled shapes)."""
+    size = max(CHUNK, -(-len(x) // CHUNK) * CHUNK)
+    return np.concatenate([x, np.repeat(x[-1:], size - len(x), axis=0)])
 
 
 def plan_ompl(scene, planner: str, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0.0,
@@ -179,8 +230,8 @@ def plan_ompl(scene, planner: str, *, seed: int = 0, outlier_ratio: float = 0.0,
         measurements, exploratory = problem.measurements, problem.exploratory_motions
     else:
         check = OracleValidity(world_for(sc), st)
-    start_ok, goal_ok = check.state(start_q), check.state(goal_q)  # compiles the checks (timed apart)
-    check.motion(start_q, goal_q)
+    check.warm(start_q, goal_q)  # compilation, timed apart
+    start_ok, goal_ok = check.state(start_q), check.state(goal_q)
     check.checks = 0
     compile_s = time.perf_counter() - t_compile
 
@@ -237,13 +288,12 @@ def plan_ompl(scene, planner: str, *, seed: int = 0, outlier_ratio: float = 0.0,
         simplify_s = None
         q = np.zeros((0, spec.nq))
         if solved:
-            t1, used = time.perf_counter(), check.checks
-            ss.simplifySolution(ob.PlannerTerminationCondition(
-                lambda: check.checks - used >= SIMPLIFY_CHECKS or time.perf_counter() - t1 > SIMPLIFY_S))
+            t1 = time.perf_counter()
+            path, simplifier = ss.getSolutionPath(), og.PathSimplifier(si)
+            simplifier.reduceVertices(path, SIMPLIFY_STEPS)
+            simplifier.collapseCloseVertices(path, SIMPLIFY_STEPS)
             simplify_s = time.perf_counter() - t1
-            path = ss.getSolutionPath()
-            path.interpolate(max(2, int(math.ceil(path.length() / st.step)) + 1))
-            q = np.array([vec(s) for s in path.getStates()], np.float32)
+            q = interpolate(np.array([vec(s) for s in path.getStates()]), st.step)
     finally:
         ou.setLogLevel(level)
     checks = check.checks
@@ -257,4 +307,4 @@ def plan_ompl(scene, planner: str, *, seed: int = 0, outlier_ratio: float = 0.0,
     return plan, {"collision_checks": int(checks), "simplification_time": simplify_s, "status": int(code)}
 
 
-__all__ = ["ModelFreeValidity", "OracleValidity", "PEERS", "plan_ompl"]
+__all__ = ["ModelFreeValidity", "OracleValidity", "PEERS", "interpolate", "plan_ompl"]
