@@ -1,10 +1,11 @@
 """Trials run: one group of trials (one scene, cell, planner and estimator, several seeds) is one call.
 
-``run_group`` is what every executor calls, in-process, in a spawned worker or as a Ray task. It loops
-over ``vmrrt.plan`` / ``vmrrt.run`` today; a batched planner (``plan_batch``) can take its place
-inside without changing a row. A row has exactly the columns ``vmrrt.app.db.RUN_NAMES``. A trial
-whose planner raises is stored as ``status`` CRASH with the error in ``failure_reason`` (it fails
-the same way again, so a resumed sweep does not retry it).
+``run_group`` is what every executor calls, in-process, in a spawned worker or as a Ray task. vmrrt's
+trials of a group plan in one ``plan_cell`` call (a loop over ``vmrrt.plan`` today; the batched
+``vmrrt.plan_batch`` takes its place there without changing a row). A row has exactly the columns
+``vmrrt.app.db.RUN_NAMES``. A trial whose planner raises is stored as ``status`` CRASH (or
+INVALID_START / INVALID_GOAL for a problem the camera cannot pose) with the error in
+``failure_reason``: it fails the same way again, so a resumed sweep does not retry it.
 
 Ground truth of every row: ``correct_solution`` is ``vmrrt.world.grade.path_violations`` of the
 path (dense, true features, 3D ray casts, C-MuJoCo contacts) in the noise-free world;
@@ -22,6 +23,7 @@ from vmrrt.app.db import RUN_NAMES, Status
 from vmrrt.app.provenance import device, git_commit, vmrrt_version
 from vmrrt.app.run import run
 from vmrrt.app.worlds import resolve_scene, world_for
+from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.smooth import path_length
 from vmrrt.world.grade import Outcome, path_violations
 
@@ -84,48 +86,107 @@ def execution_fields(row: dict, result) -> None:
                joint_limit_violations=int(d["joint_limit_violations"]))
 
 
-def run_trial(trial) -> dict:
-    """One trial's row (exactly ``RUN_NAMES``)."""
-    t0 = time.perf_counter()
-    row = empty_row(trial)
-    scene = resolve_scene(trial.scene)
-    truth = world_for(scene)  # noise-free: the ground-truth re-checks
-    wp = trial.world_parameters()
-    try:
-        if trial.planner == "direct":
-            result = run(scene, seed=trial.seed, rollouts=trial.rollouts, direct=True, **wp)
-            row.update(time=0.0, measurements=int(result.plan_fields["measurements"]),
-                       exploratory_motions=int(result.plan_fields["exploratory_motions"]), status=int(Status.UNKNOWN))
-            execution_fields(row, result)
-        else:
-            st = trial.planner_settings()
-            if trial.planner == "vmrrt":
-                plan, extra = simulate.plan(scene, seed=trial.seed, settings=st, **wp), {}
-            else:
-                from vmrrt.app.ompl_peer import plan_ompl
+def plan_cell(scene, seeds, *, outlier_ratio: float = 0.0, noise_px: float = 0.0,
+              settings: PlannerSettings | None = None) -> list:
+    """vmrrt's plans of one cell for several seeds: the one place a sweep calls the planner.
 
-                plan, extra = plan_ompl(scene, trial.planner, seed=trial.seed, settings=st,
-                                        time_limit=trial.time_limit, **wp)
-            plan_fields(row, plan, truth, extra)
-            if trial.run == "plan+execute" and plan.solved:
-                execution_fields(row, run(scene, seed=trial.seed, rollouts=trial.rollouts, plan=plan, **wp))
-    except ValueError as e:  # an invalid problem: the start or goal is not seen, a bad shape
-        text = str(e)
-        row.update(status=int(Status.INVALID_GOAL if text.startswith("goal") else Status.INVALID_START),
-                   solved=0, failure_reason=f"{type(e).__name__}: {text}")
-    except Exception as e:  # noqa: BLE001 - a planner crash is a result (OMPL's CRASH), stored with its message
-        row.update(status=int(Status.CRASH), solved=0, failure_reason=f"{type(e).__name__}: {e}")
-    row["wall_time"] = time.perf_counter() - t0
-    return row
+    Today a loop over ``vmrrt.plan``; a batched planner (``vmrrt.plan_batch``, one compiled call per
+    group of seeds) takes its place here without changing a row.
+
+    Args:
+      scene:         a ``Scene`` or a scene path
+      seeds:         the trials' seeds                                   (G,)
+      outlier_ratio, noise_px: the camera's
+      settings:      the cell's ``PlannerSettings`` (estimator and margin included)
+
+    Returns:
+      one ``Plan`` per seed, in the order of ``seeds``.
+    """
+    return [simulate.plan(scene, seed=int(s), outlier_ratio=outlier_ratio, noise_px=noise_px, settings=settings)
+            for s in seeds]
+
+
+def _failed(row: dict, e: Exception) -> None:
+    """A trial that raised: an invalid problem (the start or goal not seen) or a planner crash (OMPL's CRASH)."""
+    text = str(e)
+    if isinstance(e, ValueError):
+        status = Status.INVALID_GOAL if text.startswith("goal") else Status.INVALID_START
+    else:
+        status = Status.CRASH
+    row.update(status=int(status), solved=0, failure_reason=f"{type(e).__name__}: {text}")
+
+
+def _finish(trial, row: dict, scene, truth, wp: dict, plan=None, extra=None, exc=None) -> None:
+    """A trial's row from its plan (or its error): ground-truth re-check, then execution when asked."""
+    try:
+        if exc is not None:
+            raise exc
+        plan_fields(row, plan, truth, extra)
+        if trial.run == "plan+execute" and plan.solved:
+            execution_fields(row, run(scene, seed=trial.seed, rollouts=trial.rollouts, plan=plan, **wp))
+    except Exception as e:  # noqa: BLE001 - a failed trial is a result, stored with its message
+        _failed(row, e)
+
+
+def run_trial(trial) -> dict:
+    """One trial's row (exactly ``RUN_NAMES``), planned alone (``run_group`` batches vmrrt's)."""
+    return run_group([trial])[0][1]
 
 
 def run_group(group) -> list[tuple[str, dict]]:
     """Runs one group of trials (same scene, cell, planner, estimator; several seeds): [(trial id, row), ...].
 
-    The group is the unit of batching: today a loop over ``run_trial``; with a batched planner, one
-    ``plan_batch`` call over the group's seeds, giving the same rows.
+    The group is the unit of batching: vmrrt's trials plan in one ``plan_cell`` call over the group's
+    seeds (if that raises, each trial plans alone so that the error is its own); OMPL's peers and the
+    direct baseline run trial by trial. ``wall_time`` is the group's wall time shared out evenly.
     """
-    return [(t.id, run_trial(t)) for t in group]
+    t0 = time.perf_counter()
+    t = group[0]
+    if any((g.scene, g.params, g.planner, g.estimator) != (t.scene, t.params, t.planner, t.estimator) for g in group):
+        raise ValueError("a group holds trials of one scene, cell, planner and estimator")
+    scene = resolve_scene(t.scene)
+    truth = world_for(scene)  # noise-free: the ground-truth re-checks
+    wp = t.world_parameters()
+    rows = [empty_row(g) for g in group]
+    if t.planner == "vmrrt":
+        st = t.planner_settings()
+        try:
+            plans = [(p, None) for p in plan_cell(scene, [g.seed for g in group], settings=st, **wp)]
+        except Exception:  # noqa: BLE001 - find which trial fails, and how
+            plans = []
+            for g in group:
+                try:
+                    plans.append((plan_cell(scene, [g.seed], settings=st, **wp)[0], None))
+                except Exception as e:  # noqa: BLE001
+                    plans.append((None, e))
+        for g, row, (plan, exc) in zip(group, rows, plans):
+            _finish(g, row, scene, truth, wp, plan=plan, exc=exc)
+    elif t.planner == "direct":
+        for g, row in zip(group, rows):
+            try:
+                result = run(scene, seed=g.seed, rollouts=g.rollouts, direct=True, **wp)
+                row.update(time=0.0, measurements=int(result.plan_fields["measurements"]),
+                           exploratory_motions=int(result.plan_fields["exploratory_motions"]),
+                           status=int(Status.UNKNOWN))
+                execution_fields(row, result)
+            except Exception as e:  # noqa: BLE001
+                _failed(row, e)
+    else:
+        from vmrrt.app.ompl_peer import plan_ompl
+
+        st = t.planner_settings()
+        for g, row in zip(group, rows):
+            try:
+                plan, extra = plan_ompl(scene, g.planner, seed=g.seed, settings=st, time_limit=g.time_limit, **wp)
+            except Exception as e:  # noqa: BLE001
+                plan, extra, exc = None, None, e
+            else:
+                exc = None
+            _finish(g, row, scene, truth, wp, plan=plan, extra=extra, exc=exc)
+    wall = (time.perf_counter() - t0) / len(group)
+    for row in rows:
+        row["wall_time"] = wall
+    return [(g.id, row) for g, row in zip(group, rows)]
 
 
-__all__ = ["execution_fields", "jacobian_error", "plan_fields", "run_group", "run_trial"]
+__all__ = ["execution_fields", "jacobian_error", "plan_cell", "plan_fields", "run_group", "run_trial"]
