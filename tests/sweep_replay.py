@@ -4,10 +4,10 @@
 
 The driver, the database and the resume logic are the real ones; only the trials' rows come from
 REFERENCE.db (rows a real executor computed), so the child can be killed many times cheaply. Each
-transaction holds for ``HOLD_S`` after BEGIN, so that kills land inside transactions too.
+transaction prints "tx" at BEGIN and holds ``HOLD_S`` before COMMIT, so that kills land inside
+transactions too.
 """
 
-import sqlite3
 import sys
 import time
 
@@ -15,12 +15,13 @@ from vmrrt.app import db as dbmod
 from vmrrt.app.driver import sweep
 from vmrrt.app.sweep import load_sweep
 
-HOLD_S = 0.03
+HOLD_S = 0.05
 GAP_S = 0.02
 
 
 def replay(reference: str):
-    ref = dbmod.Database(reference).rows()
+    with dbmod.Database(reference, readonly=True) as store:
+        ref = store.rows()
     names = dbmod.RUN_NAMES
 
     def executor(groups):
@@ -31,7 +32,9 @@ def replay(reference: str):
     return executor
 
 
-def slow_transactions():
+def announced_transactions():
+    """Each write transaction prints "tx" when it begins and holds ``HOLD_S`` before its COMMIT (its rows
+    written, not yet committed), so that the parent can kill the driver inside one."""
     original = dbmod.Database.transaction
 
     def transaction(self):
@@ -40,9 +43,11 @@ def slow_transactions():
         class Held:
             def __enter__(self):
                 tx.__enter__()
-                time.sleep(HOLD_S)
+                print("tx", flush=True)
 
             def __exit__(self, *exc):
+                if exc[0] is None:
+                    time.sleep(HOLD_S)
                 return tx.__exit__(*exc)
 
         return Held()
@@ -52,8 +57,7 @@ def slow_transactions():
 
 if __name__ == "__main__":
     spec, path, reference = sys.argv[1:4]
-    sqlite3.connect(reference).close()
-    slow_transactions()
+    announced_transactions()
     print("ready", flush=True)
     sweep(load_sweep(spec), path, executor=replay(reference), progress=None)
     print("done", flush=True)

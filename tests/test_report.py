@@ -86,3 +86,25 @@ def test_report_command(hand_db, tmp_path, capsys):
     assert "report.md" in capsys.readouterr().out
     assert cli.main(["report", str(tmp_path / "none.db")]) == 2
     assert "no database" in capsys.readouterr().err
+
+
+def test_experiment_figures_script(hand_db, tmp_path):
+    """``experiments/figures.py`` writes the statistics JSON and the figure of a sweep database."""
+    import importlib.util
+    import json
+    import os
+    import shutil
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "figures.py")
+    spec = importlib.util.spec_from_file_location("experiment_figures", path)
+    figures = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(figures)
+    results, docs = tmp_path / "results", tmp_path / "docs"
+    results.mkdir()
+    shutil.copy(hand_db, results / "margin.db")
+    assert figures.main(["--results", str(results), "--docs", str(docs)]) == 0
+    data = json.loads((results / "margin.json").read_text())
+    assert data["db"].endswith("margin.db") and data["git_commits"] == [] and len(data["stats"]) == 2
+    s = next(x for x in data["stats"] if x["margin_px"] == 10.0)
+    assert s["success"] == 0.75 and s["time_median"] == 2.0 and s["execution_success"] == pytest.approx(0.6)
+    assert (docs / "sweep_margin.png").stat().st_size > 10_000

@@ -18,9 +18,13 @@ import time
 import pytest
 
 from conftest import FLAGSHIP
-from vmrrt.app.db import RUN_NAMES, TIMING_COLUMNS, Database
+from sweep_replay import HOLD_S
+from vmrrt.app import trials
+from vmrrt.app.db import RUN_NAMES, TIMING_COLUMNS, Database, Status
 from vmrrt.app.driver import sweep
-from vmrrt.app.sweep import load_sweep
+from vmrrt.app.executors import use_compilation_cache
+
+use_compilation_cache()  # the reference run's kernels are loaded, not compiled again, by the executors' workers
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -38,6 +42,16 @@ margin_px = [10.0, 14.0]
 max_rounds = 20
 """
 KILLS = 12
+VMRRT_SWEEP = f"""
+name = "vmrrt-tiny"
+scenes = ["{FLAGSHIP}"]
+seeds = 2
+run = "plan+execute"
+group = 2
+[grid]
+outlier_ratio = [0.2]
+noise_px = [0.5]
+"""
 
 
 def _env():
@@ -73,6 +87,35 @@ def test_local_rows_are_real(reference):
         assert r["collision_checks"] > 0 and r["time"] > 0 and r["planner"] == "ompl-oracle"
     assert {r["margin_px"] for r in rows.values()} == {10.0, 14.0}
     assert sorted(r["seed"] for r in rows.values()) == [0, 0, 1, 1, 2, 2]
+
+
+def test_vmrrt_plans_a_group_in_one_call_and_executes(tmp_path, monkeypatch):
+    """vmrrt's trials of a group go to ``plan_cell`` together; a group that raises is retried trial by
+    trial, so that only the failing trial is stored as failed; solved plans are executed and graded."""
+    spec = tmp_path / "vmrrt.toml"
+    spec.write_text(VMRRT_SWEEP)
+    calls, original = [], trials.plan_cell
+
+    def plan_cell(scene, seeds, **kw):
+        calls.append(list(seeds))
+        if 1 in seeds:
+            raise ValueError("goal features are not all seen (injected for seed 1)")
+        return original(scene, seeds, **kw)
+
+    monkeypatch.setattr(trials, "plan_cell", plan_cell)
+    s = sweep(str(spec), str(tmp_path / "vmrrt.db"), progress=None)
+    assert s.ran == 2 and s.failed == 1
+    assert calls == [[0, 1], [0], [1]]
+    with Database(tmp_path / "vmrrt.db") as store:
+        rows = {r["seed"]: r for r in store.rows().values()}
+    bad = rows.pop(1)
+    assert bad["status"] == Status.INVALID_GOAL and bad["solved"] == 0 and "injected" in bad["failure_reason"]
+    for r in rows.values():
+        assert r["planner"] == "vmrrt_tukey" and r["solved"] == 1 and r["status"] == Status.EXACT_SOLUTION
+        assert r["iterations"] > 0 and r["measurements"] > 0 and r["time"] > 0 and r["solution_length"] > 0
+        assert 0 < r["jacobian_error"] < 1 and r["correct_solution"] in (0, 1)
+        assert r["executed"] == 1 and r["execution_success"] in (0.0, 1.0) and r["outcome"] is not None
+        assert r["final_error_px"] is not None and r["device"] and r["git_commit"]
 
 
 def test_rerun_skips_everything(reference):
@@ -119,32 +162,53 @@ def _integrity(db) -> dict:
         conn.close()
 
 
+def _kill_sometime(child, rng) -> bool:
+    """SIGKILL the replaying driver at a random moment: a random time after its start, or inside its
+    1st-4th write transaction (after its rows are written, before COMMIT). False if it ended first."""
+    if rng.random() < 0.3:
+        time.sleep(rng.uniform(0.0, 0.15))
+    else:
+        want, seen = rng.randint(1, 4), 0
+        while seen < want:
+            line = child.stdout.readline()
+            if not line or line.strip() == "done":
+                return False
+            seen += line.strip() == "tx"
+        time.sleep(rng.uniform(0.0, 0.8 * HOLD_S))
+    if child.poll() is not None:
+        return False
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    return True
+
+
 def test_sigkill_at_random_moments_then_resume(reference, tmp_path):
     """The driver, killed >= 10 times (some inside a write transaction), then resumed: exact rows."""
     spec, ref_db, rows = reference
     db = tmp_path / "killed.db"
+    journal = str(db) + "-journal"
     rng = random.Random(17)
+    cmd = [sys.executable, os.path.join(HERE, "sweep_replay.py"), str(spec), str(db), str(ref_db)]
     kills = inside = 0
-    while True:
-        child = subprocess.Popen([sys.executable, os.path.join(HERE, "sweep_replay.py"), str(spec), str(db), str(ref_db)],
-                                 stdout=subprocess.PIPE, text=True, env=_env())
+    for _ in range(3 * KILLS):
+        if kills == KILLS:
+            break
+        child = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=_env())
         assert child.stdout.readline().strip() == "ready"
-        if kills < KILLS:
-            time.sleep(rng.uniform(0.0, 0.25))
-            if child.poll() is None:
-                child.send_signal(signal.SIGKILL)
-                child.wait()
-                kills += 1
-                inside += os.path.exists(str(db) + "-journal") and os.path.getsize(str(db) + "-journal") > 0
-                if os.path.exists(db):
-                    c = _integrity(db)
-                    assert c["orphans"] == 0 and c["trials"][0] == c["trials"][1] == c["trials"][2] == c["runs"]
-                continue
-        out, _ = child.communicate(timeout=120)
-        assert child.returncode == 0 and "done" in out
-        break
-    assert kills >= 10, kills
-    assert inside >= 1, "no kill landed inside a write transaction"
+        if not _kill_sometime(child, rng):
+            child.communicate(timeout=120)
+            continue
+        kills += 1
+        inside += os.path.exists(journal) and os.path.getsize(journal) > 0  # a hot journal: killed mid-write
+        if os.path.exists(db):
+            c = _integrity(db)  # opening rolls a hot journal back, as the next driver's open does
+            assert c["orphans"] == 0 and c["trials"][0] == c["trials"][1] == c["trials"][2] == c["runs"]
+    assert kills == KILLS, kills
+    assert inside >= 3, f"only {inside} kills landed inside a write transaction"
+    c = _integrity(db)
+    assert c["runs"] < 6, "the killed drivers stored everything: the resume below tests nothing"
+    out = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=120)
+    assert out.returncode == 0 and "done" in out.stdout, out.stderr
     c = _integrity(db)
     assert c["runs"] == 6 and c["trials"] == (6, 6, 6) and c["orphans"] == 0
     with Database(db) as store:

@@ -123,11 +123,17 @@ class Database:
     """An OMPL benchmark database, opened (and created) for one driver.
 
     Args:
-      path:  the SQLite file (its folder is created)
+      path:     the SQLite file (its folder is created)
+      readonly: open an existing database to read it only (no schema, no writes)
     """
 
-    def __init__(self, path):
+    def __init__(self, path, readonly: bool = False):
         self.path = os.fspath(path)
+        if readonly:
+            if not os.path.isfile(self.path):
+                raise ValueError(f"no database at {self.path}")
+            self.conn = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, isolation_level=None)
+            return
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
         self.conn = sqlite3.connect(self.path, isolation_level=None)  # transactions are explicit
         self.conn.execute("PRAGMA foreign_keys = ON")
@@ -195,6 +201,9 @@ class Database:
                                             f"({', '.join('?' * len(names))})", values)
                     self.conn.execute("INSERT INTO vmrrt_experiments VALUES (?, ?)", (key, cur.lastrowid))
                     row = (cur.lastrowid,)
+                else:  # the same cell run again, on more seeds perhaps (``--seeds N`` first, then all)
+                    self.conn.execute("UPDATE experiments SET runcount = ?, seed = ? WHERE id = ? AND runcount < ?",
+                                      (runcount, seeds, row[0], runcount))
                 experiments[t.cell] = row[0]
             for t in trials:
                 pk = (t.planner, t.estimator)
