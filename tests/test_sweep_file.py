@@ -109,3 +109,18 @@ def test_scene_paths_relative_to_the_file(tmp_path, monkeypatch):
     path.write_text(textwrap.dedent(GOOD).replace(FLAGSHIP, rel))
     monkeypatch.chdir("/")
     assert load_sweep(path).scenes == (os.path.abspath(FLAGSHIP),)
+
+
+def test_experiment_files_are_valid():
+    """Every experiments/*.toml loads; each has its figure and database named in the README."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    names = sorted(f[:-5] for f in os.listdir(os.path.join(root, "experiments")) if f.endswith(".toml"))
+    assert {"outliers", "noise", "margin", "direct_vs_planned", "ompl"} <= set(names)
+    readme = open(os.path.join(root, "README.md")).read()
+    for name in names:
+        sw = load_sweep(os.path.join(root, "experiments", f"{name}.toml"))
+        assert sw.name == name and len(sw.seeds) >= 10  # paper-sized: run with --seeds N for less
+        if f"docs/sweep_{name}.png" in readme:
+            assert f"experiments/results/{name}.db" in readme and f"experiments/results/{name}.json" in readme
+            assert os.path.isfile(os.path.join(root, "docs", f"sweep_{name}.png"))
+            assert os.path.isfile(os.path.join(root, "experiments", "results", f"{name}.json"))
