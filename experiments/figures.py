@@ -42,11 +42,12 @@ PANELS = {  # panel: (y label, log scale)
     "execution": ("execution success (95 % Wilson)", False),
     "clean": ("GT-clean solved paths (95 % Wilson)", False),
     "time": ("plan time, s (median, IQR)", True),
+    "margin": ("min true occlusion margin, px", False),
 }
 FIGURES = {  # sweep name: (x parameter, panels)
     "outliers": ("outlier_ratio", ("jacobian", "success", "execution", "clean", "time")),
-    "noise": ("noise_px", ("jacobian", "success", "execution", "clean", "time")),
-    "margin": ("margin_px", ("success", "execution", "clean", "time")),
+    "noise": ("noise_px", ("jacobian", "success", "execution", "margin", "time")),
+    "margin": ("margin_px", ("success", "execution", "clean", "margin", "time")),
     "ompl": ("outlier_ratio", ("success", "clean", "time")),
     "direct_vs_planned": ("experiment", ("execution",)),
 }
@@ -58,6 +59,8 @@ def _point(stat: dict, panel: str) -> tuple[float, float, float]:
         return stat["jacobian_error_median"], stat["jacobian_error_q1"], stat["jacobian_error_q3"]
     if panel == "time":
         return stat["time_median"], stat["time_q1"], stat["time_q3"]
+    if panel == "margin":
+        return stat["true_margin_median"], stat["true_margin_q1"], stat["true_margin_q3"]
     if panel == "success":
         return stat["success"], stat["success_lo"], stat["success_hi"]
     if panel == "execution":
@@ -110,7 +113,7 @@ def draw(name: str, db: str, stats: list[dict], out: str) -> str:
             ax.set(xlabel=x, ylabel=label)
             if log:
                 ax.set_yscale("log")
-            else:
+            elif panel != "margin":
                 ax.set_ylim(-0.05, 1.05)
     axes[0][0].legend(fontsize=7)
     n = sum(s["trials"] for s in stats)

@@ -46,7 +46,10 @@ def hand_db(tmp_path):
         exps, planners = store.prepare(sw, trials)
         for t in trials:
             values = (HAND if t.params == (("margin_px", 10.0),) else OTHER)[t.seed]
-            assert store.write(t.id, exps[t.cell], planners[(t.planner, t.estimator)], _row(t.seed, *values))
+            row = _row(t.seed, *values)
+            if t.params == (("margin_px", 10.0),) and values[5]:
+                row["min_true_occlusion_margin_px"] = (5.0, 1.0, 3.0)[t.seed]  # the three executed trials
+            assert store.write(t.id, exps[t.cell], planners[(t.planner, t.estimator)], row)
     return db
 
 
@@ -72,6 +75,8 @@ def test_report_statistics_equal_the_hand_computed_example(hand_db, tmp_path):
     # rollouts 2 + 2 + 1 with successes 2 + 1 + 0: 3 of 5
     assert s["executed"] == 5 and s["execution_success"] == pytest.approx(0.6)
     assert (s["execution_lo"], s["execution_hi"]) == pytest.approx((0.2307, 0.8824), abs=1e-4)
+    # smallest true occlusion margins of the executed trials 5, 1, 3 px: median 3, quartiles 2 and 4
+    assert (s["true_margin_median"], s["true_margin_q1"], s["true_margin_q3"]) == pytest.approx((3.0, 2.0, 4.0))
     names = {p.rsplit("/", 1)[-1] for p in r["files"]}
     assert {"report.md", "report.csv", "margin_px.png"} <= names
     with open(out / "report.csv") as fh:

@@ -4,7 +4,8 @@ One row per planner configuration and parameter point (the experiment's name and
 columns): trials, plan success with its 95 % Wilson interval, median and interquartile range of the
 plan time and of the Jacobian error, the fraction of solved paths that pass the ground-truth re-check,
 execution success (mean over the trials that were executed) with its Wilson interval over the
-rollouts, and ground-truth violations. Written as ``report.md`` and ``report.csv``; figures
+rollouts, ground-truth violations, and the median and interquartile range of the smallest true
+occlusion margin of the executed trials (px, ground truth along the servo's motion). Written as ``report.md`` and ``report.csv``; figures
 ``<parameter>.png`` (success and plan time against each parameter that takes several values, one
 line per planner configuration).
 
@@ -26,7 +27,8 @@ Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 
 COLUMNS = ("planner", "experiment", "trials", "solved", "success", "success_lo", "success_hi", "time_median",
            "time_q1", "time_q3", "correct", "violations", "jacobian_error_median", "jacobian_error_q1",
-           "jacobian_error_q3", "executed", "execution_success", "execution_lo", "execution_hi")
+           "jacobian_error_q3", "executed", "execution_success", "execution_lo", "execution_hi",
+           "true_margin_median", "true_margin_q1", "true_margin_q3")
 
 
 def wilson(successes: float, n: int, z: float = Z95) -> tuple[float, float]:
@@ -92,12 +94,14 @@ def summarise(params: list[str], runs: list[dict]) -> list[dict]:
         rollouts = sum(r["executed"] for r in ex)
         ok = sum(r["execution_success"] * r["executed"] for r in ex)
         elo, ehi = wilson(ok, rollouts)
+        mm, m1, m3 = _quartiles(r.get("min_true_occlusion_margin_px") for r in ex)
         row = dict(planner=key[0], experiment=key[1], trials=n, solved=solved, success=solved / n, success_lo=lo,
                    success_hi=hi, time_median=tm, time_q1=t1, time_q3=t3,
                    correct=correct / len(paths) if paths else math.nan,
                    violations=sum(r.get("gt_violation_count") or 0 for r in rs),
                    jacobian_error_median=jm, jacobian_error_q1=j1, jacobian_error_q3=j3, executed=rollouts,
-                   execution_success=ok / rollouts if rollouts else math.nan, execution_lo=elo, execution_hi=ehi)
+                   execution_success=ok / rollouts if rollouts else math.nan, execution_lo=elo, execution_hi=ehi,
+                   true_margin_median=mm, true_margin_q1=m1, true_margin_q3=m3)
         row.update(zip(params, key[2:]))
         out.append(row)
     return out
