@@ -61,7 +61,10 @@ def _env():
 
 
 def _stable(rows: dict) -> dict:
-    return {tid: {k: v for k, v in r.items() if k not in TIMING_COLUMNS} for tid, r in rows.items()}
+    """Rows without their timings, and without the source commit (a commit made while the test runs
+    changes it between the reference and a later run, rightly)."""
+    drop = (*TIMING_COLUMNS, "git_commit")
+    return {tid: {k: v for k, v in r.items() if k not in drop} for tid, r in rows.items()}
 
 
 @pytest.fixture(scope="module")
