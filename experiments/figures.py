@@ -87,7 +87,7 @@ def draw(name: str, db: str, stats: list[dict], out: str) -> str:
     params = _params(stats)
     if x is None or (x != "experiment" and x not in params):
         x = next((p for p in params if len({s[p] for s in stats}) > 1), "experiment")
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(max(3.6 * len(panels), 8.0), 3.4), squeeze=False)
     planners = list(dict.fromkeys(s["planner"] for s in stats))
     if x == "experiment":  # bars per scene
         scenes = list(dict.fromkeys(s["experiment"] for s in stats))
