@@ -90,8 +90,8 @@ def plan_cell(scene, seeds, *, outlier_ratio: float = 0.0, noise_px: float = 0.0
               settings: PlannerSettings | None = None) -> list:
     """vmrrt's plans of one cell for several seeds: the one place a sweep calls the planner.
 
-    Today a loop over ``vmrrt.plan``; a batched planner (``vmrrt.plan_batch``, one compiled call per
-    group of seeds) takes its place here without changing a row.
+    One ``vmrrt.plan_batch`` call: the group's seeds plan in one compiled loop (each plan's
+    ``plan_time_s`` is the batch's wall time over its plans).
 
     Args:
       scene:         a ``Scene`` or a scene path
@@ -102,8 +102,8 @@ def plan_cell(scene, seeds, *, outlier_ratio: float = 0.0, noise_px: float = 0.0
     Returns:
       one ``Plan`` per seed, in the order of ``seeds``.
     """
-    return [simulate.plan(scene, seed=int(s), outlier_ratio=outlier_ratio, noise_px=noise_px, settings=settings)
-            for s in seeds]
+    return simulate.plan_batch(scene, seeds=[int(s) for s in seeds], outlier_ratio=outlier_ratio, noise_px=noise_px,
+                               settings=settings)
 
 
 def _failed(row: dict, e: Exception) -> None:
