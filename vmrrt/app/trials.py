@@ -25,7 +25,7 @@ from vmrrt.app.run import run
 from vmrrt.app.worlds import resolve_scene, world_for
 from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.smooth import path_length
-from vmrrt.world.grade import Outcome, path_violations
+from vmrrt.world.grade import path_violations
 
 def jacobian_error(world, q: np.ndarray, J: np.ndarray) -> float | None:
     """Median over waypoints of ‖Ĵ_s − J_s‖_F / ‖J_s‖_F on the target rows (``World.jacobian``), None for no path.

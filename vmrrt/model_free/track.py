@@ -27,7 +27,6 @@ References:
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 MAD_NORMAL = 0.6744897501960817  # Φ⁻¹(3/4): median |x| of a standard normal
