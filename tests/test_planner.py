@@ -134,7 +134,7 @@ def _solved_path(problem, st):
         if int(s.status) == Status.SOLVED:
             break
     assert int(s.status) == Status.SOLVED, Status(int(s.status)).describe(st)
-    tree, node, K, fits = jax.device_get(path_nodes(s, s.path_q.shape[0]))
+    tree, node, K, fits = jax.device_get(path_nodes(jax.device_put(s), s.path_q.shape[0]))
     assert fits and K == s.path_n
     tree, node = tree[:K], node[:K]
     rows = s.row[tree, node].tolist()
@@ -187,7 +187,7 @@ def test_path_order_across_trees_and_save_load(pinhole, tmp_path):
     d = p2.as_dict()
     assert set(d) == {"scene", "seed", "solved", "plan_time_s", "waypoints", "path_q", "path_s", "min_fov_margin_px",
                       "min_occlusion_margin_px", "measurements", "outliers_detected", "exploratory_motions",
-                      "failure_reason", "mode"}
+                      "failure_reason", "mode", "rounds", "samples", "batch_time_s"}
     assert d["waypoints"] == len(d["path_q"]) == len(d["path_s"]) and d["min_fov_margin_px"] >= st.margin_px
 
 
@@ -346,7 +346,7 @@ def _resolve(spec, st, state, solution):
     from vmrrt.model_free.validity import Thresholds
 
     th = Thresholds(np.float32(st.margin_px), np.float32(st.margin_rad), np.float32(st.min_singular), np.int32(3))
-    return jax.device_get(resolve(spec, state.replace(solution=np.asarray(solution, np.int32)), th, st.L))
+    return jax.device_get(resolve(spec, jax.device_put(state.replace(solution=np.asarray(solution, np.int32))), th, st.L))
 
 
 def test_a_path_edge_that_fails_its_recheck_is_cut_and_its_data_point_stays_out():
