@@ -145,7 +145,12 @@ def _solved_path(problem, st):
         if ta == tb:
             assert s.parent[ta, b] == a or s.parent[ta, a] == b, f"{ta}:{a}-{b} is no tree edge"
         else:
-            assert not shared and {(ta, a), (tb, b)} == {(w, n_x), (1 - w, n_y)}, "only the connection joins the trees"
+            # the connection joins the trees; when its two nodes hold one data point (shared), the path
+            # keeps tree w's and goes on to the other node's parent
+            other = int(s.parent[1 - w, n_y]) if shared else n_y
+            assert {(ta, a), (tb, b)} == {(w, n_x), (1 - w, other)}, "only the connection joins the trees"
+    if shared:
+        assert s.row[w, n_x] == s.row[1 - w, n_y], "a shared connection is one data point in both trees"
     assert s.alive[tree, node].all()
     # the assembled path (path-consistent Jacobians) passes the fine check at L points, although the
     # trees grew with the coarse one at grow_L
