@@ -106,7 +106,7 @@ def test_rendered_camera_is_never_traced(camera, flagship):
 def test_host_rollout_equals_the_jitted_rollout(flagship):
     """The frame-by-frame servo runs the same control law as the lax.scan rollout."""
     world = vmrrt.World(flagship, noise_px=0.5, outlier_ratio=0.2)
-    spec, st = flagship.spec, ServoSettings(noise_px=0.5)
+    spec, st = flagship.spec, ServoSettings()
     s0 = np.asarray(world.features(flagship.start_q[None].astype(np.float32)))[0, : spec.ns]
     s1 = np.asarray(world.features(flagship.goal_q[None].astype(np.float32)))[0, : spec.ns]
     J = np.asarray(world.jacobian(np.stack([flagship.start_q, flagship.goal_q]).astype(np.float32)))[:, : spec.ns]
