@@ -310,7 +310,10 @@ def _polygon_hidden_by_obstacle(scene, q, n=GRID):
     from vmrrt.world.camera import OCCLUSION_EPS
 
     m, d = scene.model, mujoco.MjData(scene.model)
-    boxes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == scene.obstacle_body]
+    from vmrrt.world.camera import RAY_GROUPS
+
+    # the geoms the world's rays see (the markers of the rendered camera, group 3, are not among them)
+    boxes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == scene.obstacle_body and RAY_GROUPS[m.geom_group[g]]]
     assert boxes and all(m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in boxes), "obstacle must be boxes"
     out = np.zeros(len(q), bool)
     for i, qi in enumerate(np.asarray(q, np.float64)):
