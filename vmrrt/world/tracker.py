@@ -77,7 +77,11 @@ class Tracker:
         if lo < 0 or hi > 179:  # the band wraps around red
             wrap = (lo + 180, 179) if lo < 0 else (0, hi - 180)
             mask |= cv2.inRange(hsv, (wrap[0], MIN_SATURATION, MIN_VALUE), (wrap[1], 255, 255))
-        n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        # the blobs lie inside the bounding box of the band's pixels: label only that window (markers are small)
+        x0, y0, bw, bh = cv2.boundingRect(mask)
+        if bw == 0 or bh == 0:
+            return np.full(2, np.nan)
+        n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask[y0:y0 + bh, x0:x0 + bw], connectivity=8)
         if n <= 1:
             return np.full(2, np.nan)
         best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
@@ -86,7 +90,7 @@ class Tracker:
             return np.full(2, np.nan)
         x, y, w, h = (int(stats[best, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
         H, W = mask.shape
-        if x == 0 or y == 0 or x + w == W or y + h == H:
+        if x + x0 == 0 or y + y0 == 0 or x + x0 + w == W or y + y0 + h == H:
             return np.full(2, np.nan)  # cut by the image border: the centre is unknown
         ys, xs = np.nonzero(labels[y:y + h, x:x + w] == best)
         pts = np.stack([xs + x, ys + y], axis=1).astype(np.float32)
@@ -94,7 +98,7 @@ class Tracker:
         fill = area / (np.pi * max(radius, 0.5) ** 2)
         if fill < self.min_fill:
             return np.full(2, np.nan)
-        return centroids[best] + 0.5
+        return centroids[best] + (x0 + 0.5, y0 + 0.5)
 
 
 def palette(n: int, start_deg: float = 40.0, stop_deg: float = 320.0) -> list[tuple[float, float, float]]:
