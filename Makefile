@@ -26,7 +26,7 @@ demo: system-deps $(STAMP)
 	$(VENV)/bin/vmrrt demo --out results/demo
 
 test: system-deps $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -v --durations=30
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_world.py --quick

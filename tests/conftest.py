@@ -2,7 +2,15 @@
 
 import os
 
+import atexit
+import shutil
+import tempfile
+
 os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's offscreen renderer; must be set before mujoco loads
+# Sweep workers (subprocesses) share JAX's persistent compilation cache: a fresh folder per test session,
+# never the user's. This process itself does not turn the cache on.
+os.environ["VMRRT_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="vmrrt-test-jax-cache-")
+atexit.register(shutil.rmtree, os.environ["VMRRT_COMPILATION_CACHE"], ignore_errors=True)
 
 import numpy as np
 import pytest

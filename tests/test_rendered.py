@@ -13,6 +13,7 @@ import pytest
 import vmrrt
 from conftest import FLAGSHIP, around
 from vmrrt.model_free.servo import ServoSettings, rollout
+from vmrrt.app.worlds import close_rendered
 from vmrrt.model_free.servo_host import host_rollout
 from vmrrt.world.grade import Outcome, path_violations
 from vmrrt.world.rendered import RenderedCamera, scene_tracker
@@ -22,6 +23,14 @@ TRACK_MEDIAN_PX = 1.0     # the issue's bound on the median error of tracked vis
 FALSE_REPORT_RATE = 0.02  # of the reported points, at most this many where the true point is hidden
 SUBPIXEL_PX = 0.2         # synthetic discs drawn at 1/16 px: centroids of whole discs land this close
 SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _close_cameras():
+    """The cameras ``vmrrt.plan(camera="rendered")`` kept are closed when this module ends (GL contexts are
+    freed here, never by the garbage collector in a later test)."""
+    yield
+    close_rendered()
 
 
 @pytest.fixture(scope="module")

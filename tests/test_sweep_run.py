@@ -22,9 +22,6 @@ from sweep_replay import HOLD_S
 from vmrrt.app import trials
 from vmrrt.app.db import RUN_NAMES, TIMING_COLUMNS, Database, Status
 from vmrrt.app.driver import sweep
-from vmrrt.app.executors import use_compilation_cache
-
-use_compilation_cache()  # the reference run's kernels are loaded, not compiled again, by the executors' workers
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)

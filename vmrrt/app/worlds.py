@@ -20,8 +20,8 @@ from vmrrt.world.scene import Scene, load_scene
 class LRU:
     """A small least-recently-used cache of compiled functions and worlds, keyed on the scene's content."""
 
-    def __init__(self, maxsize: int):
-        self.maxsize, self.items = maxsize, collections.OrderedDict()
+    def __init__(self, maxsize: int, evict=None):
+        self.maxsize, self.items, self.evict = maxsize, collections.OrderedDict(), evict
 
     def get(self, key, make):
         if key in self.items:
@@ -29,8 +29,16 @@ class LRU:
             return self.items[key]
         value = self.items[key] = make()
         if len(self.items) > self.maxsize:
-            self.items.popitem(last=False)
+            _, old = self.items.popitem(last=False)
+            if self.evict is not None:
+                self.evict(old)
         return value
+
+    def clear(self):
+        while self.items:
+            _, old = self.items.popitem(last=False)
+            if self.evict is not None:
+                self.evict(old)
 
 
 _WORLDS = LRU(16)
@@ -64,7 +72,12 @@ def world_for(scene, noise_px: float = 0.0, outlier_ratio: float = 0.0) -> World
 
 
 CAMERAS = ("simulated", "rendered")
-_RENDERED = LRU(4)
+_RENDERED = LRU(4, evict=lambda cam: cam.close())  # a renderer's GL context is freed here, never by the garbage collector
+
+
+def close_rendered() -> None:
+    """Closes the rendered cameras ``observer_for`` keeps (their GL contexts); later calls make new ones."""
+    _RENDERED.clear()
 
 
 _READINGS = LRU(16)  # one readings function per camera: the compiled plan is keyed on it
@@ -104,4 +117,4 @@ def observer_for(scene, camera: str = "simulated", noise_px: float = 0.0, outlie
     return _RENDERED.get(scene_key(sc), lambda: RenderedCamera(sc))
 
 
-__all__ = ["CAMERAS", "LRU", "observer_for", "observer_of", "resolve_scene", "world_for"]
+__all__ = ["CAMERAS", "LRU", "close_rendered", "observer_for", "observer_of", "resolve_scene", "world_for"]

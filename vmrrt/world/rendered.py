@@ -12,7 +12,9 @@ Needs ``MUJOCO_GL=egl`` (software EGL on CPU machines) or ``osmesa`` before mujo
 
 from __future__ import annotations
 
+import atexit
 import copy
+import weakref
 
 import jax
 import mujoco
@@ -71,6 +73,7 @@ class RenderedCamera:
         if self._renderer is None:
             width, height = self.spec.image_size
             self._renderer = mujoco.Renderer(self._model, height, width)
+            _track_open(self)
         d = self._data
         d.qpos[:] = self.scene.qpos_default
         d.qpos[: self.spec.nq] = q
@@ -96,9 +99,32 @@ class RenderedCamera:
             np.zeros((0, self.spec.ny), np.float32)
 
     def close(self):
+        """Frees the renderer (its GL context); the next frame makes a new one."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+_OPEN: "weakref.WeakSet[RenderedCamera]" = weakref.WeakSet()  # cameras with a live renderer
+_HOOKED: list = []  # the exit hook is registered
+
+
+def _close_open() -> None:
+    for cam in list(_OPEN):
+        cam.close()
+
+
+def _track_open(cam: RenderedCamera) -> None:
+    """Remembers a camera with a live renderer; the first one registers the exit hook that closes them all.
+
+    MuJoCo terminates its EGL display in an exit hook of its own, registered when the first context
+    is made; this one, registered after it, runs before it (exit hooks run last in, first out), so no
+    context is freed on a terminated display.
+    """
+    if not _HOOKED:
+        atexit.register(_close_open)
+        _HOOKED.append(True)
+    _OPEN.add(cam)
 
 
 __all__ = ["RenderedCamera", "scene_tracker"]
