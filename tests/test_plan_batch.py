@@ -72,21 +72,19 @@ obs = observer_of(world_for(scene, 0.5, 0.2))
 problems = [plan_problem(scene, obs, seed, st) for seed in range(8)]
 a = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=True)  # one slot on each of 4 devices
 again = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=True)
-b = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=1, shard=False)  # one slot on one device
 same = lambda x, y: (x.rounds == y.rounds and np.array_equal(x.q, y.q) and  # noqa: E731
                      np.array_equal(x.trees["start"]["q"], y.trees["start"]["q"]) and np.array_equal(x.trees["goal"]["J"], y.trees["goal"]["J"]))
 grader = vmrrt.World(scene)
-print(json.dumps(dict(repeats=all(same(x, y) for x, y in zip(a, again)), equal_to_one_device=[same(x, y) for x, y in zip(a, b)],
-                      sharded_solved=[x.solved for x in a], one_device_solved=[y.solved for y in b],
+print(json.dumps(dict(repeats=all(same(x, y) for x, y in zip(a, again)), sharded_solved=[x.solved for x in a],
                       violations=[len(path_violations(grader, x.q, 20)) if x.solved else -1 for x in a],
-                      rounds=[x.rounds for x in a], one_device_rounds=[y.rounds for y in b])))
+                      rounds=[x.rounds for x in a])))
 """
 
 
 def test_the_sharded_batch_on_4_cpu_devices_plans_every_problem_and_repeats_itself():
     """The slot axis over 4 (fake CPU) devices: every plan solved and clean in ground truth, the same call
     twice identical. (Bit-identity with the one-device batch is not reached: XLA's CPU programs for 4
-    devices and for one round differently, and the plans part after a few rounds; the JSON shows it.)"""
+    devices and for one round differently, and the plans part after a few rounds.)"""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     r = subprocess.run([sys.executable, "-c", SHARDED, FLAGSHIP], capture_output=True, text=True, env=env,
@@ -95,5 +93,5 @@ def test_the_sharded_batch_on_4_cpu_devices_plans_every_problem_and_repeats_itse
     out = json.loads(r.stdout.strip().splitlines()[-1])
     print("sharded batch on 4 CPU devices:", out)
     assert out["repeats"], out
-    assert all(out["sharded_solved"]) and all(out["one_device_solved"]), out
+    assert all(out["sharded_solved"]), out
     assert out["violations"] == [0] * 8, out

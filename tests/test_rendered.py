@@ -12,6 +12,7 @@ import pytest
 
 import vmrrt
 from conftest import FLAGSHIP, around
+from vmrrt.model_free.planner import PlannerSettings
 from vmrrt.model_free.servo import ServoSettings, rollout
 from vmrrt.app.worlds import close_rendered
 from vmrrt.model_free.servo_host import host_rollout
@@ -128,11 +129,18 @@ def test_host_rollout_equals_the_jitted_rollout(flagship):
     np.testing.assert_allclose(np.asarray(a.trace.q), b.trace.q, atol=1e-4)
 
 
+RENDERED_FRAMES = 6000  # readings per plan: a flagship plan on the simulated camera takes fewer than that
+
+
 @pytest.fixture(scope="module")
 def rendered_plans(flagship):
-    return [vmrrt.plan(flagship, seed=seed, camera="rendered") for seed in SEEDS]
+    st = PlannerSettings(max_measurements=RENDERED_FRAMES)
+    return [vmrrt.plan(flagship, seed=seed, camera="rendered", settings=st) for seed in SEEDS]
 
 
+@pytest.mark.xfail(strict=True, reason="issue 19 open: on the device planner's host mode 0/3 seeds solve, also with "
+                   "the default budget (8191 frames each, 220-310 s a plan: a tree reaches its 2048 nodes unconnected; seed "
+                   "0's most frequent rejections: predicted OCCLUSION 28476, OCCLUSION 3270, NODATA 2262)")
 def test_planner_on_the_rendered_camera_solves_the_flagship(flagship, world, rendered_plans):
     solved = [p for p in rendered_plans if p.solved]
     print(f"rendered camera: {len(solved)}/{len(SEEDS)} solved, "

@@ -85,15 +85,12 @@ def test_direct_fields_and_trajectories():
 
 @pytest.mark.slow
 def test_planned_execution_succeeds_on_flagship(flagship_plans):
-    """Flagship, seeds 0-29, 20 % outliers, 0.5 px noise: plan with seed s (one batch), execute it with rollout seed s."""
-    outcomes = []
+    """Flagship, seeds 0-29, 20 % outliers, 0.5 px noise: plan with seed s (one batch), execute it with rollout
+    seed s (one batched rollout call)."""
     plans = flagship_plans(OUTLIERS)
-    for seed, plan in enumerate(plans):
-        if not plan.solved:
-            outcomes.append("UNSOLVED")
-            continue
-        res = run(FLAGSHIP, seed=seed, rollouts=1, noise_px=NOISE, outlier_ratio=OUTLIERS, plan=plan)
-        outcomes.append(Outcome(int(res.grades.outcome[0])).name)
+    solved = [p for p in plans if p.solved]
+    g, _ = execute_plans(FLAGSHIP, solved, seeds=[p.seed for p in solved], noise_px=NOISE, outlier_ratio=OUTLIERS)
+    outcomes = [Outcome(int(o)).name for o in g.outcome] + ["UNSOLVED"] * (len(plans) - len(solved))
     print(f"planned execution, 20 % outliers: {outcomes.count('SUCCESS')}/30 succeed", collections.Counter(outcomes))
     assert outcomes.count("SUCCESS") >= 28, outcomes
 

@@ -65,23 +65,33 @@ class Tracker:
             raise ValueError(f"the tracker expects an RGB image (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
         hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
         out = np.full((self.npts, 2), np.nan)
+        # the saturated, bright pixels (every band's candidates) are found in one pass over the image; each band
+        # is then thresholded and labelled only inside the bounding box of its candidates (markers are small)
+        xy = cv2.findNonZero(cv2.inRange(hsv, (0, MIN_SATURATION, MIN_VALUE), (179, 255, 255)))
+        if xy is None:
+            return out.reshape(-1)
+        xy = xy[:, 0]
+        hues = hsv[xy[:, 1], xy[:, 0], 0].astype(np.int32)
         for i, colour in enumerate(self.colours):
             if colour is not None:
-                out[i] = self._find(hsv, self.hue(i))
+                h = self.hue(i)
+                inband = np.abs((hues - h + 90) % 180 - 90) <= HUE_BAND  # circular hue distance
+                if inband.any():
+                    out[i] = self._find(hsv, h, xy[inband])
         return out.reshape(-1)
 
-    def _find(self, hsv: np.ndarray, hue: int) -> np.ndarray:
-        """Centroid (u, v) of the largest round blob of one hue band, NaN pair when none."""
+    def _find(self, hsv: np.ndarray, hue: int, xy: np.ndarray) -> np.ndarray:
+        """Centroid (u, v) of the largest round blob of one hue band, NaN pair when none; ``xy`` (N, 2): the band's
+        pixels (column, row)."""
+        x0, y0 = xy.min(0)
+        bw, bh = xy.max(0) - (x0, y0) + 1
+        roi = hsv[y0:y0 + bh, x0:x0 + bw]
         lo, hi = hue - HUE_BAND, hue + HUE_BAND
-        mask = cv2.inRange(hsv, (max(lo, 0), MIN_SATURATION, MIN_VALUE), (min(hi, 179), 255, 255))
+        mask = cv2.inRange(roi, (max(lo, 0), MIN_SATURATION, MIN_VALUE), (min(hi, 179), 255, 255))
         if lo < 0 or hi > 179:  # the band wraps around red
             wrap = (lo + 180, 179) if lo < 0 else (0, hi - 180)
-            mask |= cv2.inRange(hsv, (wrap[0], MIN_SATURATION, MIN_VALUE), (wrap[1], 255, 255))
-        # the blobs lie inside the bounding box of the band's pixels: label only that window (markers are small)
-        x0, y0, bw, bh = cv2.boundingRect(mask)
-        if bw == 0 or bh == 0:
-            return np.full(2, np.nan)
-        n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask[y0:y0 + bh, x0:x0 + bw], connectivity=8)
+            mask |= cv2.inRange(roi, (wrap[0], MIN_SATURATION, MIN_VALUE), (wrap[1], 255, 255))
+        n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:
             return np.full(2, np.nan)
         best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
@@ -89,7 +99,7 @@ class Tracker:
         if area < self.min_area:
             return np.full(2, np.nan)
         x, y, w, h = (int(stats[best, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
-        H, W = mask.shape
+        H, W = hsv.shape[:2]
         if x + x0 == 0 or y + y0 == 0 or x + x0 + w == W or y + y0 + h == H:
             return np.full(2, np.nan)  # cut by the image border: the centre is unknown
         ys, xs = np.nonzero(labels[y:y + h, x:x + w] == best)
