@@ -12,6 +12,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's offscreen renderer; must b
 os.environ["VMRRT_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="vmrrt-test-jax-cache-")
 atexit.register(shutil.rmtree, os.environ["VMRRT_COMPILATION_CACHE"], ignore_errors=True)
 
+import jax
 import numpy as np
 import pytest
 
@@ -22,6 +23,34 @@ SCENES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
 FLAGSHIP = os.path.join(SCENES, "wam_occlusion.xml")
 FREE = os.path.join(SCENES, "wam_free.xml")
 BLOCKED = os.path.join(SCENES, "wam_blocked.xml")
+
+
+def _mappings() -> int:
+    """Memory mappings of this process (Linux), 0 where /proc is not there."""
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 0
+
+
+def _max_mappings() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 65530
+
+
+@pytest.fixture(autouse=True)
+def _bounded_code_mappings():
+    """XLA's CPU backend maps each compiled kernel's code on its own (one planner round: ~2700 mappings), and
+    a process past the kernel's ``vm.max_map_count`` (65530 by default) segfaults in its next compilation:
+    the whole suite in one process gets there. Before a test, past half that count, the compiled programs are
+    dropped (``jax.clear_caches``: the mappings go with them); later tests compile what they need again."""
+    if _mappings() > _max_mappings() // 2:
+        jax.clear_caches()
+    yield
 
 
 @pytest.fixture(scope="session")
