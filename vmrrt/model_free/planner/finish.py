@@ -1,19 +1,21 @@
 """A connected path made short and smooth on the device: shortcut, optax smoothing, the final check.
 
-One jitted call finishes ``chunk`` paths at once (``vmap`` over paths; a batch of plans uses
-``FINISH_CHUNK``), padded to a few fixed shapes: ``Kb`` waypoint slots (a power of two, at least
-``MIN_SLOTS``). For each path:
+Two jitted calls finish ``chunk`` paths at once (``vmap`` over paths; a batch of plans uses
+``FINISH_CHUNK``), padded to a few fixed shapes (``slots``: powers of two, at least
+``MIN_SLOTS``; a path of K waypoints repeats its last one). For each path:
 
-1. **shortcut**: every edge ``(i, j)`` with ``0 < j - i <= WINDOW`` and, beyond the path's own
-   edges, at most ``shortcut_max`` long in joint space (the edge check predicts readings with the
-   end points' Jacobians, which hold over short edges only) is checked at ``L`` points; the
-   shortest path over the edges that pass (dynamic programming on the waypoint order) is kept;
-2. **smoothing** (``settings.smooth``): ``vmrrt.model_free.planner.smooth``'s optax descent;
-   the result is re-checked at ``L`` points and kept only when every edge passes and the path got
-   shorter, so no margin of a returned path is ever below the safety margin.
+1. **shortcut** (on ``slots(K)`` waypoint slots): every edge ``(i, j)`` with ``0 < j - i <= WINDOW``
+   and, beyond the path's own edges, at most ``shortcut_max`` long in joint space (the edge check
+   predicts readings with the end points' Jacobians, which hold over short edges only) is checked
+   at ``L`` points; the shortest path over the edges that pass (dynamic programming on the waypoint
+   order) is kept;
+2. **smoothing** (``settings.smooth``; on ``slots(K')`` slots of the shortcut path's K' waypoints:
+   the descent's cost grows faster than linearly with the slots, so sizing it to the shorter path
+   halves it): ``vmrrt.model_free.planner.smooth``'s optax descent; the result is re-checked at
+   ``L`` points and kept only when every edge passes and the path got shorter, so no margin of a
+   returned path is ever below the safety margin.
 
-Shapes: ``chunk`` paths, ``Kb`` waypoint slots (a path of K waypoints repeats its last one), ``W``
-the shortcut window.
+Shapes: ``chunk`` paths, ``Kb`` waypoint slots, ``W`` the shortcut window.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from vmrrt.model_free.validity import Thresholds, check_edge
 from vmrrt.types import Spec
 
 WINDOW = 8  # shortcut edges reach at most this many waypoints ahead
-MIN_SLOTS = 32  # fewest waypoint slots of the compiled call (raw paths have 15-30 waypoints)
+MIN_SLOTS = 16  # fewest waypoint slots of a compiled call (raw paths have 15-30 waypoints, shortcut ones 9-20)
 FINISH_CHUNK = 8  # paths per call when a batch of plans is finished
 
 
@@ -92,20 +94,34 @@ def _path_length(q, K):
     return jnp.sum(jnp.where(jnp.arange(q.shape[0] - 1) < K - 1, d, 0.0))
 
 
+def _thresholds(w) -> Thresholds:
+    return Thresholds(w[0], w[1], w[2], jnp.int32(3))
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def _finish(spec: Spec, static: tuple, q, y, J, K, w):
-    """Every path of the batch shortcut, smoothed and checked: (q, y, K, fov, occ, smoothed) per path."""
+def _shortcut(spec: Spec, static: tuple, q, y, J, K, w):
+    """Every path of the batch shortcut and compacted (its kept waypoints first): (q, y, J, K) per path."""
     TRACES["finish"] += 1
-    L, steps, do_shortcut, do_smooth = static
-    margin_px, margin_rad, min_singular, shortcut_max, radius, lr, buffer, weight = (w[i] for i in range(8))
-    th = Thresholds(margin_px, margin_rad, min_singular, jnp.int32(3))
+    L, do_shortcut = static
+
+    def one(q, y, J, K):
+        keep, K = shortcut_one(spec, q, y, J, K, _thresholds(w), w[3], L, do_shortcut)
+        return _compact(keep, q, y, J) + (K,)
+
+    return jax.vmap(one)(q, y, J, K)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _smooth_check(spec: Spec, static: tuple, q, y, J, K, w):
+    """Every path of the batch smoothed (when that passes) and checked: (q, y, fov, occ, valid, smoothed) per path."""
+    TRACES["finish"] += 1
+    L, steps, do_smooth = static
+    margin_px, margin_rad, _, _, radius, lr, buffer, weight = (w[i] for i in range(8))
+    th = _thresholds(w)
     run = descent(spec, q.shape[1], min(L, BARRIER_POINTS), steps)
 
     def one(q, y, J, K):
-        Kb = q.shape[0]
-        keep, K = shortcut_one(spec, q, y, J, K, th, shortcut_max, L, do_shortcut)
-        q, y, J = _compact(keep, q, y, J)
-        k = jnp.arange(Kb)
+        k = jnp.arange(q.shape[0])
         a, b = k[:-1], k[1:]
         if do_smooth:
             movable = (k > 0) & (k < K - 1)
@@ -119,7 +135,7 @@ def _finish(spec: Spec, static: tuple, q, y, J, K, w):
         else:
             better = jnp.bool_(False)
         ev = _edges(spec, q, y, J, a, b, th, L)
-        return q, y, J, K, ev.fov_margin, ev.occlusion_margin, ev.valid, better
+        return q, y, ev.fov_margin, ev.occlusion_margin, ev.valid, better
 
     return jax.vmap(one)(q, y, J, K)
 
@@ -156,15 +172,18 @@ def finish_paths(spec: Spec, st: PlannerSettings, paths: list[tuple[np.ndarray, 
         rows += [rows[0]] * (chunk - len(rows))
         q, y, J = (np.stack([r[i] for r in rows]) for i in range(3))
         K = np.array([len(p[0]) for p in part] + [len(part[0][0])] * (chunk - len(part)), np.int32)
-        out = jax.device_get(_finish(spec, (st.L, st.smooth_steps, st.shortcut, st.smooth), q, y, J, K, w))
+        q, y, J, K = jax.device_get(_shortcut(spec, (st.L, st.shortcut), q, y, J, K, w))
+        Ks = slots(int(np.max(K)))  # the shortcut paths' slots (their waypoints come first)
+        q, y, J = q[:, :Ks], y[:, :Ks], J[:, :Ks]
+        out = jax.device_get(_smooth_check(spec, (st.L, st.smooth_steps, st.smooth), q, y, J, K, w))
         for i in range(len(part)):
-            k = int(out[3][i])
-            valid = out[6][i][: k - 1]
+            k = int(K[i])
+            valid = out[4][i][: k - 1]
             if not np.all(valid):
                 raise RuntimeError(f"path {c + i}: a finished edge fails its own check "
                                    f"(edges {np.nonzero(~valid)[0].tolist()})")
-            result.append(dict(q=out[0][i][:k], y=out[1][i][:k], J=out[2][i][:k], fov_margin=out[4][i][: k - 1],
-                               occlusion_margin=out[5][i][: k - 1], smoothed=bool(out[7][i])))
+            result.append(dict(q=out[0][i][:k], y=out[1][i][:k], J=J[i][:k], fov_margin=out[2][i][: k - 1],
+                               occlusion_margin=out[3][i][: k - 1], smoothed=bool(out[5][i])))
     return result
 
 

@@ -94,7 +94,7 @@ class PlannerSettings:
       shortcut_max:     longest shortcut edge, rad (linear predictions hold over short edges)
       smooth:           optax smoothing of the waypoints (``vmrrt.model_free.planner.smooth``: squared length plus
                         a barrier on the predicted margins; kept only when every edge passes its check)
-      smooth_steps:     optimiser (Adam) steps (static)
+      smooth_steps:     optimiser (Adam) steps (static); 20: paths 0.5 % longer than after 40, at half the cost
       smooth_lr:        Adam learning rate, rad
       smooth_radius:    largest move of a waypoint, rad (its local linear model must still hold)
       smooth_buffer:    the barrier acts within this many px (and 1 x margin_rad) above the safety margins
@@ -153,7 +153,7 @@ class PlannerSettings:
     shortcut: bool = True
     shortcut_max: float = 0.2
     smooth: bool = True
-    smooth_steps: int = 40
+    smooth_steps: int = 20
     smooth_lr: float = 0.005
     smooth_radius: float = 0.05
     smooth_buffer: float = 5.0
