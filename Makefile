@@ -25,8 +25,9 @@ $(STAMP): pyproject.toml constraints.txt
 demo: system-deps $(STAMP)
 	$(VENV)/bin/vmrrt demo --out results/demo
 
+# two pytest-xdist workers: compiling (single-threaded in XLA) overlaps on the two cores; tests/conftest.py groups
 test: system-deps $(STAMP)
-	$(PY) -m pytest -v --durations=30
+	$(PY) -m pytest -v --durations=30 -n 2 --dist loadgroup
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_world.py --quick

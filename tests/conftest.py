@@ -8,9 +8,11 @@ import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's offscreen renderer; must be set before mujoco loads
 # Sweep workers (subprocesses) share JAX's persistent compilation cache: a fresh folder per test session,
-# never the user's. This process itself does not turn the cache on.
-os.environ["VMRRT_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="vmrrt-test-jax-cache-")
-atexit.register(shutil.rmtree, os.environ["VMRRT_COMPILATION_CACHE"], ignore_errors=True)
+# never the user's, made by the pytest-xdist controller (or the one process without xdist) and shared by its
+# workers. This process itself does not turn the cache on.
+if "PYTEST_XDIST_WORKER" not in os.environ or "VMRRT_COMPILATION_CACHE" not in os.environ:
+    os.environ["VMRRT_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="vmrrt-test-jax-cache-")
+    atexit.register(shutil.rmtree, os.environ["VMRRT_COMPILATION_CACHE"], ignore_errors=True)
 
 import jax
 import numpy as np
@@ -23,6 +25,22 @@ SCENES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
 FLAGSHIP = os.path.join(SCENES, "wam_occlusion.xml")
 FREE = os.path.join(SCENES, "wam_free.xml")
 BLOCKED = os.path.join(SCENES, "wam_blocked.xml")
+
+
+# make test runs two pytest-xdist workers (--dist loadgroup): the tests of a file stay on one worker (its
+# module fixtures and compiled programs are made once), and files that share the session's flagship plans
+# form one group. Longest groups first, so that the two workers end together.
+SHARED_GROUPS = {"test_planner_stats.py": "flagship_plans", "test_servo_run.py": "flagship_plans"}
+LONGEST = ("test_rendered.py", "flagship_plans", "test_planner.py", "test_plan_batch.py", "test_planner_modes.py",
+           "test_cli.py", "test_sweep_run.py")  # minutes each on 2 cores (make test's --durations)
+
+
+def pytest_collection_modifyitems(config, items):
+    group = {item: SHARED_GROUPS.get(item.path.name, item.path.name) for item in items}
+    rank = {g: i for i, g in enumerate(LONGEST)}
+    items.sort(key=lambda item: rank.get(group[item], len(LONGEST)))  # stable: a file's own order stays
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(group[item]))
 
 
 def _mappings() -> int:

@@ -129,13 +129,21 @@ def test_host_rollout_equals_the_jitted_rollout(flagship):
     np.testing.assert_allclose(np.asarray(a.trace.q), b.trace.q, atol=1e-4)
 
 
-RENDERED_FRAMES = 6000  # readings per plan: a flagship plan on the simulated camera takes fewer than that
+RENDERED_FRAMES = 5200  # readings per plan: 39 of 40 flagship plans on the simulated camera take fewer than that
+NEEDED = 2  # of the SEEDS, solved
 
 
 @pytest.fixture(scope="module")
 def rendered_plans(flagship):
+    """Plans of the SEEDS in order, until the outcome is decided (NEEDED solved, or too many failed to reach it)."""
     st = PlannerSettings(max_measurements=RENDERED_FRAMES)
-    return [vmrrt.plan(flagship, seed=seed, camera="rendered", settings=st) for seed in SEEDS]
+    plans = []
+    for seed in SEEDS:
+        plans.append(vmrrt.plan(flagship, seed=seed, camera="rendered", settings=st))
+        solved = sum(p.solved for p in plans)
+        if solved >= NEEDED or len(plans) - solved > len(SEEDS) - NEEDED:
+            break
+    return plans
 
 
 @pytest.mark.xfail(strict=True, reason="issue 19 open: on the device planner's host mode 0/3 seeds solve, also with "
@@ -143,9 +151,9 @@ def rendered_plans(flagship):
                    "0's most frequent rejections: predicted OCCLUSION 28476, OCCLUSION 3270, NODATA 2262)")
 def test_planner_on_the_rendered_camera_solves_the_flagship(flagship, world, rendered_plans):
     solved = [p for p in rendered_plans if p.solved]
-    print(f"rendered camera: {len(solved)}/{len(SEEDS)} solved, "
+    print(f"rendered camera: {len(solved)}/{len(rendered_plans)} solved of the first {len(rendered_plans)} seeds, "
           f"{[p.measurements for p in rendered_plans]} frames, {[round(p.plan_time_s, 1) for p in rendered_plans]} s")
-    assert len(solved) >= 2, [p.failure_reason for p in rendered_plans]
+    assert len(solved) >= NEEDED, [p.failure_reason for p in rendered_plans]
     for p in solved:
         assert path_violations(world, p.q, 20) == [], p.seed
 
