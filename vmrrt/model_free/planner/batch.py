@@ -2,15 +2,17 @@
 
 ``S`` slots (a power of two, at most ``max_slots``: by default ``CPU_SLOTS`` on a CPU, where more
 slots only queue on its cores, and ``ACCELERATOR_SLOTS`` elsewhere) hold one plan each. One compiled call runs
-rounds of every running slot (a finished slot keeps its state) until some slot finishes while
-problems wait, or until every slot has finished; the host then swaps the finished slots' states
-for the waiting problems' initial states and calls again. So a batch costs about the rounds of
-its plans divided by ``S``, not ``S`` times its slowest plan. The slot axis is sharded over the
+rounds of every running slot (a finished slot keeps its state) until every problem has finished:
+the problems' initial states wait in one device buffer, and after a round the finished slots write
+their final states into their problems' rows of it and take the next waiting problems (as batched
+GPU planners do; no trip to the host). So a batch costs about the rounds of its plans divided by
+``S``, not ``S`` times its slowest plan. The slot axis is sharded over the
 local devices (a 1-D mesh) when there are several and they divide ``S``: under ``shard_map`` each
 device loops over its own ``S / devices`` slots, the program that one device (a mesh of one) runs
 with that many slots.
 
-Shapes: ``S`` slots; every ``PlannerState`` leaf gets a leading slot axis.
+Shapes: ``S`` slots, ``N`` problem rows (a multiple of ``S``); every ``PlannerState`` leaf gets a leading
+slot or row axis.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from vmrrt.model_free.planner.state import PlannerState, Status
 from vmrrt.types import Spec
 
 CPU_SLOTS, ACCELERATOR_SLOTS = 8, 1024
+REFILL = 64  # finished slots written out and refilled per round at most (more wait a round)
 AXIS = "plans"  # the mesh axis of the slots
 
 
@@ -47,36 +50,59 @@ def slot_count(n: int, max_slots: int | None = None) -> int:
     return min(1 << (n - 1).bit_length(), 1 << (m - 1).bit_length())
 
 
-def _loop(spec: Spec, st: PlannerSettings, states: PlannerState, pvec, waiting, observer) -> PlannerState:
-    """Rounds of every running slot (a finished one keeps its state) until one finishes while problems
-    wait (``waiting``), or all have finished."""
+def _loop(spec: Spec, st: PlannerSettings, slots: PlannerState, pid, buf: PlannerState, pvec, observer):
+    """Rounds of every running slot until every problem of ``buf`` has finished; returns ``buf`` with each
+    problem's final state in its row.
+
+    ``buf`` (N rows) holds the waiting problems' initial states; ``pid`` (S,) the problem each slot holds (-1:
+    none). After a round, up to ``R`` finished slots write their state into their problem's row of ``buf`` and
+    take the next waiting problems' initial states from it (rows not yet started: never one just written), so
+    a batch costs about the rounds of its plans divided by ``S``, with no trip to the host."""
     one = plan_step(spec, st)
+    S, N = pid.shape[0], buf.status.shape[0]
+    R = min(S, REFILL)
 
     def step(s):
         return jax.lax.cond(s.status == Status.RUNNING, lambda x: one(x, pvec, observer), lambda x: x, s)
 
-    def cond(states):
-        running = states.status == Status.RUNNING
-        return jnp.where(waiting, jnp.all(running), jnp.any(running))
+    def swap(c):
+        slots, pid, nxt, buf = c
+        done = (slots.status != Status.RUNNING) & (pid >= 0)
+        sel = jnp.nonzero(done, size=R, fill_value=S)[0]  # (R,) finished slots; S: none
+        live = sel < S
+        at = jnp.minimum(sel, S - 1)
+        buf = jax.tree.map(lambda b, s: b.at[jnp.where(live, pid[at], N)].set(s[at], mode="drop"), buf, slots)
+        new = nxt + jnp.cumsum(live) - 1  # the next waiting problems, in slot order
+        take = live & (new < N)
+        slots = jax.tree.map(lambda s, b: s.at[jnp.where(take, sel, S)].set(b[jnp.minimum(new, N - 1)], mode="drop"),
+                             slots, buf)
+        pid = pid.at[jnp.where(live, sel, S)].set(jnp.where(take, new, -1), mode="drop")
+        return slots, pid, (nxt + jnp.sum(take)).astype(jnp.int32), buf
 
-    return jax.lax.while_loop(cond, jax.vmap(step), states)
+    def body(c):
+        slots, pid, nxt, buf = c
+        slots = jax.vmap(step)(slots)
+        c = (slots, pid, nxt, buf)
+        return jax.lax.cond(jnp.any((slots.status != Status.RUNNING) & (pid >= 0)), swap, lambda c: c, c)
+
+    nxt = jnp.int32(min(S, N))
+    return jax.lax.while_loop(lambda c: jnp.any(c[1] >= 0), body, (slots, pid, nxt, buf))[3]
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=3)
-def _plans(spec: Spec, st: PlannerSettings, mesh, states: PlannerState, pvec, waiting, observer) -> PlannerState:
-    """``_loop`` on each device of ``mesh`` over its own slots (``shard_map``: every device loops on its own,
-    with no traffic between devices; one device is a mesh of one, so it runs the same program)."""
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3), donate_argnums=4)
+def _plans(spec: Spec, st: PlannerSettings, mesh, per_device: int, buf: PlannerState, pvec, observer) -> PlannerState:
+    """Every problem of ``buf`` planned: ``_loop`` on each device of ``mesh`` over its own slots and its own
+    rows of ``buf``, ``per_device`` slots each (``shard_map``: every device loops on its own, with no traffic
+    between devices; one device is a mesh of one, so it runs the same program)."""
     TRACES["plan_batch"] += 1
     P = jax.sharding.PartitionSpec
-    local = jax.shard_map(lambda s, p, w, o: _loop(spec, st, s, p, w, o), mesh=mesh,
-                          in_specs=(P(AXIS), P(), P(), P()), out_specs=P(AXIS), check_vma=False)
-    return local(states, pvec, waiting, observer)
 
+    def local(b, p, o):
+        slots = jax.tree.map(lambda a: a[:per_device], b)  # the first problems of this device's rows
+        pid = jnp.arange(per_device, dtype=jnp.int32)  # rows are a multiple of the slots
+        return _loop(spec, st, slots, pid, b, p, o)
 
-@functools.partial(jax.jit, donate_argnums=0)
-def _put(states: PlannerState, i, s: PlannerState) -> PlannerState:
-    """``states`` with slot ``i`` holding ``s``."""
-    return jax.tree.map(lambda a, b: a.at[i].set(b), states, s)
+    return jax.shard_map(local, mesh=mesh, in_specs=(P(AXIS), P(), P()), out_specs=P(AXIS), check_vma=False)(buf, pvec, observer)
 
 
 def _mesh(S: int, shard: bool):
@@ -98,26 +124,18 @@ def run_batch(observer, spec: Spec, states: list[PlannerState], st: PlannerSetti
     pvec = jnp.asarray(param_vector(st))
     c0 = compile_seconds()
     t0 = time.perf_counter()
-    idle = states[0].replace(status=jnp.int32(Status.ROUNDS))  # a padding slot: already finished
-    first = list(states[:S]) + [idle] * (S - min(n, S))
-    slot_of = list(range(min(n, S))) + [-1] * (S - min(n, S))
-    batch = jax.tree.map(lambda *a: jnp.stack(a), *first)
     mesh = _mesh(S, shard)
-    batch = jax.device_put(batch, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS)))
-    nxt, out = S, [None] * n
-    while True:
-        batch = _plans(spec, cst, mesh, batch, pvec, jnp.bool_(nxt < n), obs)
-        status = np.asarray(jax.device_get(batch.status))
-        done = [i for i in range(S) if slot_of[i] >= 0 and status[i] != Status.RUNNING]
-        for i in done:
-            out[slot_of[i]] = jax.device_get(jax.tree.map(lambda a: a[i], batch))
-            if nxt < n:
-                batch = _put(batch, np.int32(i), states[nxt])
-                slot_of[i], nxt = nxt, nxt + 1
-            else:
-                slot_of[i] = -1
-        if all(s < 0 for s in slot_of):
-            break
+    D = mesh.size
+    rows = -(-n // S) * S  # a multiple of the slots (and of the devices): padding rows are finished already
+    padded = list(states) + [states[0].replace(status=jnp.int32(Status.ROUNDS))] * (rows - n)
+    # device d plans rows d, d + D, ...: interleaved, so that the padding spreads over the devices
+    order = [i for d in range(D) for i in range(d, rows, D)]
+    buf = jax.tree.map(lambda *a: jnp.stack(a), *[padded[i] for i in order])
+    buf = jax.device_put(buf, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS)))
+    buf = _plans(spec, cst, mesh, S // D, buf, pvec, obs)
+    fetched = jax.device_get(buf)
+    at = {i: k for k, i in enumerate(order)}
+    out = [jax.tree.map(lambda a: a[at[i]], fetched) for i in range(n)]
     wall = time.perf_counter() - t0
     compile_s = compile_seconds() - c0
     return out, dict(compile_s=compile_s, device_s=wall - compile_s, wall_s=wall, slots=S)
