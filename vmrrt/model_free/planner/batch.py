@@ -113,12 +113,24 @@ def _mesh(S: int, shard: bool):
     return jax.sharding.Mesh(np.array(devices), (AXIS,))
 
 
-def run_batch(observer, spec: Spec, states: list[PlannerState], st: PlannerSettings, max_slots: int | None = None,
+def take_rows(states: PlannerState, idx) -> PlannerState:
+    """The rows ``idx`` of stacked states (host numpy leaves; PRNG keys stay typed keys); nothing compiles."""
+    def take(a):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(np.asarray(jax.random.key_data(a))[idx])
+        return np.asarray(a)[idx]
+
+    return jax.tree.map(take, states)
+
+
+def run_batch(observer, spec: Spec, states: PlannerState, st: PlannerSettings, max_slots: int | None = None,
               shard: bool = True) -> tuple[list[PlannerState], dict]:
-    """Every problem's final state (fetched, in order) and timings (s): compile, device, wall."""
+    """Every problem's final state (fetched, in order) and timings (s): compile, device, wall.
+
+    ``states``: the problems' initial states, stacked (``loop.initial_states``)."""
     if st.max_time_s is not None:
         raise ValueError("settings.max_time_s needs host mode (plan_with); a batch plans on the device")
-    n = len(states)
+    n = int(states.status.shape[0])
     S = slot_count(n, max_slots)
     cst, obs = compiled_settings(st), as_pytree(observer)
     pvec = jnp.asarray(param_vector(st))
@@ -127,18 +139,18 @@ def run_batch(observer, spec: Spec, states: list[PlannerState], st: PlannerSetti
     mesh = _mesh(S, shard)
     D = mesh.size
     rows = -(-n // S) * S  # a multiple of the slots (and of the devices): padding rows are finished already
-    padded = list(states) + [states[0].replace(status=jnp.int32(Status.ROUNDS))] * (rows - n)
     # device d plans rows d, d + D, ...: interleaved, so that the padding spreads over the devices
-    order = [i for d in range(D) for i in range(d, rows, D)]
-    buf = jax.tree.map(lambda *a: jnp.stack(a), *[padded[i] for i in order])
+    order = np.array([i for d in range(D) for i in range(d, rows, D)])
+    buf = take_rows(states, np.where(order < n, order, 0))
+    buf = buf.replace(status=np.where(order < n, buf.status, np.int32(Status.ROUNDS)).astype(np.int32))
     buf = jax.device_put(buf, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS)))
     buf = _plans(spec, cst, mesh, S // D, buf, pvec, obs)
     fetched = jax.device_get(buf)
-    at = {i: k for k, i in enumerate(order)}
+    at = {int(i): k for k, i in enumerate(order)}
     out = [jax.tree.map(lambda a: a[at[i]], fetched) for i in range(n)]
     wall = time.perf_counter() - t0
     compile_s = compile_seconds() - c0
     return out, dict(compile_s=compile_s, device_s=wall - compile_s, wall_s=wall, slots=S)
 
 
-__all__ = ["run_batch", "slot_count", "default_slots", "CPU_SLOTS", "ACCELERATOR_SLOTS"]
+__all__ = ["run_batch", "take_rows", "slot_count", "default_slots", "CPU_SLOTS", "ACCELERATOR_SLOTS"]

@@ -47,6 +47,8 @@ from vmrrt.model_free.planner import batch, loop
 from vmrrt.model_free.planner.plan import Plan
 from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.finish import FINISH_CHUNK, finish_paths
+
+INIT_CHUNK = 8  # problems per batched call of a batch's initial states
 from vmrrt.model_free.planner.state import Stat, Status, reason_name
 from vmrrt.types import Spec
 
@@ -132,18 +134,11 @@ def plan_batch_with(observer, spec: Spec, problems, *, settings: PlannerSettings
                          "that is not one with plan_with, problem by problem (host mode)")
     t0 = time.perf_counter()
     c0 = compile_seconds()
-    states = []
     for i, pr in enumerate(problems):
         missing = [k for k in PROBLEM_KEYS if k not in pr]
         if missing:
             raise ValueError(f"problem {i} lacks {missing} (a problem holds {PROBLEM_KEYS})")
-        try:
-            states.append(loop.initial_state(spec, pr["start_y"], pr["goal_s"], pr["memory"], start_q=pr["start_q"],
-                                             goal_q=pr["goal_q"], settings=st, key=_key(pr["seed"]),
-                                             measurements=pr.get("measurements", 0),
-                                             exploratory_motions=pr.get("exploratory_motions", 0)))
-        except ValueError as e:
-            raise ValueError(f"problem {i}: {e}") from None
+    states = loop.initial_states(spec, [dict(pr, key=_key(pr["seed"])) for pr in problems], st, chunk=INIT_CHUNK)
     finals, times = batch.run_batch(observer, spec, states, st, max_slots=max_slots, shard=shard)
     per = {n: times[n] / len(problems) for n in ("compile_s", "device_s")}
     results = [dict(_result(f, st, dict(per, explore_s=0.0)), mode="device") for f in finals]

@@ -75,66 +75,135 @@ def _invalid_message(which: str, pv, i: int, q) -> str:
 
 def initial_state(spec: Spec, start_y, goal_s, memory: Memory, *, start_q, goal_q, settings: PlannerSettings,
                   key: jax.Array, measurements: int = 0, exploratory_motions: int = 0) -> PlannerState:
-    """The state before the first round (host numpy, then one transfer); ValueError for a bad problem."""
+    """The state before the first round (on the device); ValueError for a bad problem."""
+    problem = dict(start_y=start_y, goal_s=goal_s, memory=memory, start_q=start_q, goal_q=goal_q, key=key,
+                   measurements=measurements, exploratory_motions=exploratory_motions)
+    return jax.device_put(jax.tree.map(lambda a: a[0], initial_states(spec, [problem], settings, indexed=False)))
+
+
+def initial_states(spec: Spec, problems, settings: PlannerSettings, chunk: int = 1, indexed: bool = True) -> PlannerState:
+    """The states before the first round of many problems, stacked (host numpy, a leading problem axis).
+
+    ``problems``: dicts of ``initial_state``'s arguments (``start_y``, ``goal_s``, ``memory``, ``start_q``,
+    ``goal_q``, ``key``, optionally ``measurements``, ``exploratory_motions``). The roots' robust Jacobians
+    and the start, goal and prefill checks run in batched calls of ``chunk`` problems (a problem's state
+    depends on this count, not on the other problems of its call). ValueError for a bad problem (naming its
+    index when ``indexed``)."""
     st = settings
-    start_y, goal_s, start_q, goal_q = validate_inputs(spec, start_y, goal_s, memory, start_q, goal_q, st)
-    count, cap, T = int(memory.count), st.memory_capacity, st.tree_capacity
-    mq = np.zeros((cap, spec.nq), np.float32)
-    my = np.full((cap, spec.ny), np.nan, np.float32)
-    mv = np.zeros(cap, bool)
-    mq[:count], my[:count], mv[:count] = (np.asarray(a)[:count] for a in (memory.q, memory.y, memory.valid))
-    dmem = Memory(q=jnp.asarray(mq), y=jnp.asarray(my), valid=jnp.asarray(mv), count=jnp.int32(count), capacity=cap,
-                  nq=spec.nq, ny=spec.ny)
-    key, k_init = jax.random.split(key)
-    # roots: start (taught reading) and goal (taught target, obstacle predicted by the robust fit); the
-    # roots' neighbourhoods hold every teaching reading at the keyframe itself (5 or more at one
+    cap, T, P = st.memory_capacity, st.tree_capacity, PATH_SLOTS
+    n = len(problems)
+    # host: the problems' arrays, checked
+    mq = np.zeros((n, cap, spec.nq), np.float32)
+    my = np.full((n, cap, spec.ny), np.nan, np.float32)
+    mv = np.zeros((n, cap), bool)
+    ends_q = np.zeros((n, 2, spec.nq), np.float32)
+    ends_y0 = np.full((n, 2, spec.ny), np.nan, np.float32)
+    count = np.zeros(n, np.int32)
+    keys, k_init = [], []
+    for i, pr in enumerate(problems):
+        try:
+            start_y, goal_s, start_q, goal_q = validate_inputs(spec, pr["start_y"], pr["goal_s"], pr["memory"],
+                                                               pr["start_q"], pr["goal_q"], st)
+        except ValueError as e:
+            raise ValueError(f"problem {i}: {e}" if indexed else str(e)) from None
+        m = pr["memory"]
+        c = count[i] = int(m.count)
+        mq[i, :c], my[i, :c], mv[i, :c] = (np.asarray(a)[:c] for a in (m.q, m.y, m.valid))
+        ends_q[i] = start_q, goal_q
+        ends_y0[i, 0], ends_y0[i, 1, : spec.ns] = start_y, goal_s
+        key, ki = jax.random.split(pr["key"])
+        keys.append(np.asarray(jax.random.key_data(key))), k_init.append(np.asarray(jax.random.key_data(ki)))
+    # device, batched: the roots (start: taught reading; goal: taught target, obstacle predicted by the robust
+    # fit); the roots' neighbourhoods hold every teaching reading at the keyframe itself (5 or more at one
     # configuration): twice k neighbours keep the exploration around it in the fit
-    ends_q = np.stack([start_q, goal_q])
-    goal_y0 = np.concatenate([goal_s, np.full(spec.no, np.nan, np.float32)])
-    est = estimate_jacobians(dmem, ends_q, np.stack([start_y, goal_y0]), k=2 * st.k, estimator=st.estimator,
-                             radius=st.fit_radius, key=k_init, n_subsets=st.n_subsets, n_iter=st.n_iter)
-    J_ends, y_pred = np.asarray(est.J), np.asarray(est.y_pred)
+    pad = -n % chunk
+    padded = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a  # noqa: E731
+    kd = np.stack(k_init + [k_init[-1]] * pad)
+    J_ends, y_pred = [], []
+    for c in range(0, n + pad, chunk):
+        s = slice(c, c + chunk)
+        est = _root_fits(spec, (2 * st.k, st.estimator, st.n_subsets, st.n_iter, float(st.fit_radius)), padded(mq)[s], padded(my)[s], padded(mv)[s], padded(count)[s], padded(ends_q)[s],
+                         padded(ends_y0)[s], kd[s])
+        J_ends.append(np.asarray(est[0])), y_pred.append(np.asarray(est[1]))
+    J_ends, y_pred = np.concatenate(J_ends)[:n], np.concatenate(y_pred)[:n]
     # obstacle readings at the goal: the consensus of the readings taken there (teaching), else the fit
-    at_goal = mv[:count] & (np.linalg.norm(mq[:count] - goal_q, axis=1) < 1e-6)
-    goal_o = y_pred[1, spec.ns:]
-    if at_goal.sum() >= 3 and spec.nobstacle > 0:
-        goal_o = consensus(my[:count][at_goal, spec.ns:], int(at_goal.sum()), st.teach_agree_px)[0]
-    ends_y = np.stack([start_y, np.concatenate([goal_s, goal_o]).astype(np.float32)])
-    pv = check_points(spec, ends_q, ends_y, J=J_ends, margin_px=st.margin_px, margin_rad=st.margin_rad,
-                      min_singular=st.min_singular)
-    for i, name in enumerate(("start", "goal")):
-        if not bool(pv.valid[i]):
-            raise ValueError(_invalid_message(name, pv, i, ends_q[i]))
-    free = np.zeros(cap, bool)  # memory rows whose own reading is a free point (sampling targets)
-    for c in range(0, count, FREE_CHUNK):
-        n = min(FREE_CHUNK, count - c)
-        rows = np.concatenate([np.arange(c, c + n), np.full(FREE_CHUNK - n, c)])
-        fv = check_points(spec, mq[rows], my[rows], margin_px=st.margin_px, margin_rad=st.margin_rad,
-                          min_singular=st.min_singular)
-        free[c:c + n] = np.asarray(fv.valid)[:n]
-    tq = np.zeros((2, T, spec.nq), np.float32)
-    ty = np.zeros((2, T, spec.ny), np.float32)
-    tJ = np.zeros((2, T, spec.ny, spec.nq), np.float32)
-    tq[:, 0], ty[:, 0], tJ[:, 0] = ends_q, ends_y, J_ends
-    row = np.full((2, T), -3, np.int32)
-    row[:, 0] = START_ROW, GOAL_ROW
-    node_of = np.full((2, cap + 2), -1, np.int32)
-    node_of[0, START_ROW % (cap + 2)] = node_of[1, GOAL_ROW % (cap + 2)] = 0
-    good = mv[:count] & np.all(np.isfinite(my[:count, : spec.ns]), axis=1)  # the sampling box: rows that see the target
-    stats = np.zeros(len(Stat), np.int32)
-    stats[Stat.MEASUREMENTS], stats[Stat.EXPLORATORY_MOTIONS] = measurements, exploratory_motions
-    B, E, P = st.batch, st.explore_per_round, PATH_SLOTS
-    i32 = lambda v: np.int32(v)  # noqa: E731
-    return jax.device_put(PlannerState(
-        mq=mq, my=my, mv=mv, free=free, label=np.zeros(cap, np.int8), count=i32(count), tq=tq, ty=ty, tJ=tJ,
-        parent=np.full((2, T), -1, np.int32), row=row, alive=np.ones((2, T), bool), tn=np.ones(2, np.int32), node_of=node_of,
-        seen_lo=mq[:count][good].min(0) if good.any() else np.zeros(spec.nq, np.float32),
-        seen_hi=mq[:count][good].max(0) if good.any() else np.zeros(spec.nq, np.float32), seen=np.bool_(good.any()),
-        pend_q=np.zeros((B, spec.nq), np.float32), pend_w=np.zeros(B, np.int32), pend_n=i32(0),
-        req_q=np.zeros((E, spec.nq), np.float32), req_n=i32(0), key=key, explore_key=jax.random.key(0), rounds=i32(0), samples=i32(0),
-        stats=stats, reasons=np.zeros(N_REASONS, np.int32), status=i32(Status.RUNNING), solution=np.zeros(4, np.int32),
-        path_q=np.zeros((P, spec.nq), np.float32), path_y=np.zeros((P, spec.ny), np.float32),
-        path_J=np.zeros((P, spec.ny, spec.nq), np.float32), path_swapped=np.zeros(P, bool), path_n=i32(0)))
+    ends_y = ends_y0.copy()
+    ends_y[:, 1, spec.ns:] = y_pred[:, 1, spec.ns:]
+    for i in range(n):
+        c = count[i]
+        at_goal = mv[i, :c] & (np.linalg.norm(mq[i, :c] - ends_q[i, 1], axis=1) < 1e-6)
+        if at_goal.sum() >= 3 and spec.nobstacle > 0:
+            ends_y[i, 1, spec.ns:] = consensus(my[i, :c][at_goal, spec.ns:], int(at_goal.sum()), st.teach_agree_px)[0]
+    margins = dict(margin_px=st.margin_px, margin_rad=st.margin_rad, min_singular=st.min_singular)
+    pv = _checked(spec, padded(ends_q).reshape(-1, spec.nq), padded(ends_y).reshape(-1, spec.ny), 2 * chunk,
+                  J=padded(J_ends).reshape(-1, spec.ny, spec.nq), **margins)
+    for i in range(n):
+        for e, name in enumerate(("start", "goal")):
+            if not bool(pv.valid[2 * i + e]):
+                msg = _invalid_message(name, pv, 2 * i + e, ends_q[i, e])
+                raise ValueError(f"problem {i}: {msg}" if indexed else msg)
+    # memory rows whose own reading is a free point (sampling targets): every problem's filled rows, in calls of
+    # FREE_CHUNK rows per problem of the chunk
+    filled = np.concatenate([np.stack([np.full(c, i), np.arange(c)], 1) for i, c in enumerate(count)])
+    fv = _checked(spec, mq[filled[:, 0], filled[:, 1]], my[filled[:, 0], filled[:, 1]], FREE_CHUNK * chunk, **margins)
+    free = np.zeros((n, cap), bool)
+    free[filled[:, 0], filled[:, 1]] = fv.valid
+    tq = np.zeros((n, 2, T, spec.nq), np.float32)
+    ty = np.zeros((n, 2, T, spec.ny), np.float32)
+    tJ = np.zeros((n, 2, T, spec.ny, spec.nq), np.float32)
+    tq[:, :, 0], ty[:, :, 0], tJ[:, :, 0] = ends_q, ends_y, J_ends
+    row = np.full((n, 2, T), -3, np.int32)
+    row[:, :, 0] = START_ROW, GOAL_ROW
+    node_of = np.full((n, 2, cap + 2), -1, np.int32)
+    node_of[:, 0, START_ROW % (cap + 2)] = node_of[:, 1, GOAL_ROW % (cap + 2)] = 0
+    # the sampling box: rows that see the target
+    good = mv & np.all(np.isfinite(my[:, :, : spec.ns]), axis=2)
+    seen = good.any(axis=1)
+    seen_lo = np.where(good[..., None], mq, np.inf).min(axis=1)
+    seen_hi = np.where(good[..., None], mq, -np.inf).max(axis=1)
+    seen_lo[~seen], seen_hi[~seen] = 0.0, 0.0
+    stats = np.zeros((n, len(Stat)), np.int32)
+    stats[:, Stat.MEASUREMENTS] = [pr.get("measurements", 0) for pr in problems]
+    stats[:, Stat.EXPLORATORY_MOTIONS] = [pr.get("exploratory_motions", 0) for pr in problems]
+    B, E = st.batch, st.explore_per_round
+    full = lambda shape, v, dt: np.full((n,) + shape, v, dt)  # noqa: E731
+    return PlannerState(
+        mq=mq, my=my, mv=mv, free=free, label=full((cap,), 0, np.int8), count=count, tq=tq, ty=ty, tJ=tJ,
+        parent=full((2, T), -1, np.int32), row=row, alive=full((2, T), True, bool), tn=full((2,), 1, np.int32),
+        node_of=node_of, seen_lo=seen_lo.astype(np.float32), seen_hi=seen_hi.astype(np.float32), seen=seen,
+        pend_q=full((B, spec.nq), 0, np.float32), pend_w=full((B,), 0, np.int32), pend_n=full((), 0, np.int32),
+        req_q=full((E, spec.nq), 0, np.float32), req_n=full((), 0, np.int32),
+        key=jax.random.wrap_key_data(np.stack(keys)), explore_key=jax.random.wrap_key_data(np.zeros_like(np.stack(keys))),
+        rounds=full((), 0, np.int32), samples=full((), 0, np.int32), stats=stats,
+        reasons=full((N_REASONS,), 0, np.int32), status=full((), int(Status.RUNNING), np.int32),
+        solution=full((4,), 0, np.int32), path_q=full((P, spec.nq), 0, np.float32),
+        path_y=full((P, spec.ny), 0, np.float32), path_J=full((P, spec.ny, spec.nq), 0, np.float32),
+        path_swapped=full((P,), False, bool), path_n=full((), 0, np.int32))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _root_fits(spec: Spec, fit: tuple, mq, my, mv, count, ends_q, ends_y, key_data):
+    """The robust fits (``fit``: k, estimator, n_subsets, n_iter, radius) at both roots of each problem:
+    J (c, 2, ny, nq), y_pred (c, 2, ny)."""
+    k, estimator, n_subsets, n_iter, radius = fit
+
+    def one(mq, my, mv, count, q, y, kd):
+        memory = Memory(q=mq, y=my, valid=mv, count=count, capacity=mq.shape[0], nq=spec.nq, ny=spec.ny)
+        est = estimate_jacobians(memory, q, y, k=k, estimator=estimator, radius=radius,
+                                 key=jax.random.wrap_key_data(kd), n_subsets=n_subsets, n_iter=n_iter)
+        return est.J, est.y_pred
+
+    return jax.vmap(one)(mq, my, mv, count, ends_q, ends_y, key_data)
+
+
+def _checked(spec: Spec, q, y, rows: int, J=None, **margins):
+    """``check_points`` over the rows of q (R, nq), y (R, ny) in calls of ``rows`` rows (the last padded); fetched."""
+    R = q.shape[0]
+    out = []
+    for c in range(0, R, rows):
+        idx = np.minimum(np.arange(c, c + rows), R - 1)
+        out.append(jax.device_get(check_points(spec, q[idx], y[idx], J=None if J is None else J[idx], **margins)))
+    return jax.tree.map(lambda *a: np.concatenate(a)[:R], *out)
 
 
 ROUND_FIELDS = ("batch", "fit_slots", "connect_slots", "connect_fit_slots", "connect_steps", "k", "estimator", "n_subsets",
@@ -236,5 +305,5 @@ def run(observer, spec: Spec, state: PlannerState, st: PlannerSettings, mode: st
     return state, times
 
 
-__all__ = ["initial_state", "run", "traceable", "validate_inputs", "compiled_settings", "as_pytree", "plan_step", "jit_plan",
+__all__ = ["initial_state", "initial_states", "run", "traceable", "validate_inputs", "compiled_settings", "as_pytree", "plan_step", "jit_plan",
            "jit_round", "jit_absorb", "PATH_SLOTS", "ROUND_FIELDS"]
