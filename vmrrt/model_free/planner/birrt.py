@@ -46,7 +46,7 @@ from vmrrt.model_free.memory import Memory
 from vmrrt.model_free.planner import batch, loop
 from vmrrt.model_free.planner.plan import Plan
 from vmrrt.model_free.planner.settings import PlannerSettings
-from vmrrt.model_free.planner.finish import FINISH_CHUNK, finish_paths
+from vmrrt.model_free.planner.finish import finish_chunk, finish_paths
 
 INIT_CHUNK = 8  # problems per batched call of a batch's initial states
 from vmrrt.model_free.planner.state import Stat, Status, reason_name
@@ -142,7 +142,7 @@ def plan_batch_with(observer, spec: Spec, problems, *, settings: PlannerSettings
     finals, times = batch.run_batch(observer, spec, states, st, max_slots=max_slots, shard=shard)
     per = {n: times[n] / len(problems) for n in ("compile_s", "device_s")}
     results = [dict(_result(f, st, dict(per, explore_s=0.0)), mode="device") for f in finals]
-    finished = _finish_all(spec, st, results, chunk=FINISH_CHUNK)
+    finished = _finish_all(spec, st, results, chunk=finish_chunk())
     plans = [_finish(spec, st, r, f, seed=pr["seed"], scene=pr.get("scene", "")) for r, f, pr in zip(results, finished, problems)]
     total = time.perf_counter() - t0
     compile_s = min(compile_seconds() - c0, total)

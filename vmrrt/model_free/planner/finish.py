@@ -1,7 +1,7 @@
 """A connected path made short and smooth on the device: shortcut, optax smoothing, the final check.
 
 Two jitted calls finish ``chunk`` paths at once (``vmap`` over paths; a batch of plans uses
-``FINISH_CHUNK``), padded to a few fixed shapes (``slots``: powers of two, at least
+``finish_chunk()``), padded to a few fixed shapes (``slots``: powers of two, at least
 ``MIN_SLOTS``; a path of K waypoints repeats its last one). For each path:
 
 1. **shortcut** (on ``slots(K)`` waypoint slots): every edge ``(i, j)`` with ``0 < j - i <= WINDOW``
@@ -34,7 +34,12 @@ from vmrrt.types import Spec
 
 WINDOW = 8  # shortcut edges reach at most this many waypoints ahead
 MIN_SLOTS = 16  # fewest waypoint slots of a compiled call (raw paths have 15-30 waypoints, shortcut ones 9-20)
-FINISH_CHUNK = 8  # paths per call when a batch of plans is finished
+CPU_CHUNK, ACCELERATOR_CHUNK = 8, 128  # paths per call when a batch of plans is finished
+
+
+def finish_chunk() -> int:
+    """Paths per call when a batch is finished: a CPU gains nothing from more, an accelerator needs many."""
+    return CPU_CHUNK if jax.default_backend() == "cpu" else ACCELERATOR_CHUNK
 
 
 def slots(K: int) -> int:
@@ -187,4 +192,4 @@ def finish_paths(spec: Spec, st: PlannerSettings, paths: list[tuple[np.ndarray, 
     return result
 
 
-__all__ = ["finish_paths", "shortcut_one", "slots", "WINDOW", "MIN_SLOTS", "FINISH_CHUNK"]
+__all__ = ["finish_paths", "shortcut_one", "slots", "WINDOW", "MIN_SLOTS", "finish_chunk"]
