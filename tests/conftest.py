@@ -7,12 +7,13 @@ import shutil
 import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's offscreen renderer; must be set before mujoco loads
-# Sweep workers (subprocesses) share JAX's persistent compilation cache: a fresh folder per test session,
-# never the user's, made by the pytest-xdist controller (or the one process without xdist) and shared by its
-# workers. This process itself does not turn the cache on.
-if "PYTEST_XDIST_WORKER" not in os.environ or "VMRRT_COMPILATION_CACHE" not in os.environ:
-    os.environ["VMRRT_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="vmrrt-test-jax-cache-")
-    atexit.register(shutil.rmtree, os.environ["VMRRT_COMPILATION_CACHE"], ignore_errors=True)
+# JAX's persistent compilation cache (vmrrt.compile_cache, on when vmrrt is imported) of the test processes
+# and of every subprocess they start (sweep workers; the cache tests' own processes set their own): a fresh
+# folder per test session, never the user's, made by the pytest-xdist controller (or the one process without
+# xdist), shared by its workers and removed at exit. Set before vmrrt is imported.
+if "PYTEST_XDIST_WORKER" not in os.environ or "VMRRT_CACHE_DIR" not in os.environ:
+    os.environ["VMRRT_CACHE_DIR"] = tempfile.mkdtemp(prefix="vmrrt-test-jax-cache-")
+    atexit.register(shutil.rmtree, os.environ["VMRRT_CACHE_DIR"], ignore_errors=True)
 
 import jax
 import numpy as np

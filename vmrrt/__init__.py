@@ -4,7 +4,8 @@ The public API, in one screen. Two sides: ``vmrrt.model_free`` (memory, estimato
 planner, servo) sees only an observer ``(key, q) -> y`` and the model-free ``Spec``; ``vmrrt.world``
 (``World``, ``load_scene``, ``scenegen``, grading) simulates the camera and grades results.
 ``vmrrt.app`` joins them (``plan`` on a scene, ``run``, ``sweep`` into an OMPL benchmark database,
-``report``, the CLI, the demo).
+``report``, the CLI, the demo). Importing vmrrt turns on JAX's persistent compilation cache
+(``vmrrt.compile_cache``: ``VMRRT_CACHE_DIR`` moves it, ``VMRRT_CACHE_DIR=`` turns it off).
 """
 
 import ctypes.util as _ctypes_util
@@ -13,6 +14,12 @@ import os as _os
 # MuJoCo picks its OpenGL platform when it loads: default to EGL (software on CPU machines) for
 # offscreen rendering where an EGL library exists; elsewhere leave rendering off.
 _os.environ.setdefault("MUJOCO_GL", "egl" if _ctypes_util.find_library("EGL") else "disabled")
+
+# JAX's persistent compilation cache, on before anything compiles, so a second process loads what
+# the first compiled.
+from vmrrt import compile_cache as _compile_cache
+
+_compile_cache.enable()
 
 from vmrrt.types import Observation, Observer, Reason, Spec
 from vmrrt.world.scene import Scene, SceneError, load_scene

@@ -162,13 +162,11 @@ def _cmd_run(args) -> None:
 
 def _cmd_sweep(args) -> None:
     from vmrrt.app.driver import sweep
-    from vmrrt.app.executors import use_compilation_cache
     from vmrrt.app.sweep import load_sweep
 
     spec = load_sweep(args.file)  # the whole file is checked before anything runs
     if args.seeds is not None:
         spec = spec.first_seeds(args.seeds)
-    use_compilation_cache()
     s = sweep(spec, args.db, executor=args.executor, workers=args.workers, address=args.address)
     print(f"{s.db}: {s.ran} trials run ({s.failed} failed), {s.skipped} already stored, {s.trials} in the sweep, "
           f"{s.seconds:.0f} s")

@@ -7,8 +7,9 @@ group's rows as it finishes, so rows are the same on every executor (timing fiel
   driver with ``ray.wait``; ``address=None`` starts a local Ray (``num_cpus=workers``). Optional extra
   ``vmrrt[ray]``.
 
-Workers outside this process use JAX's persistent compilation cache (``compilation_cache_dir``), so a
-kernel compiled by one worker, or by an earlier sweep, is loaded, not compiled again.
+Workers outside this process use the driver's persistent compilation cache (``vmrrt.compile_cache``:
+the folder of ``VMRRT_CACHE_DIR``, or none where the driver has it off), so a kernel compiled by one
+worker, or by an earlier sweep, is loaded, not compiled again.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
+from vmrrt import compile_cache
 from vmrrt.app.trials import run_group
 
 EXECUTORS = ("local", "process", "ray")
@@ -25,21 +27,14 @@ RAY_RETRIES = 3
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def compilation_cache_dir() -> str:
-    """``$VMRRT_COMPILATION_CACHE``, else ``~/.cache/vmrrt/jax``."""
-    return os.environ.get("VMRRT_COMPILATION_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "vmrrt", "jax")
+def compilation_cache_dir() -> str | None:
+    """The folder of this process's persistent compilation cache (``vmrrt.compile_cache``), None when off."""
+    path = compile_cache.cache_dir()
+    return None if path is None else str(path)
 
 
-def use_compilation_cache(path: str | None = None) -> None:
-    """Turns on JAX's persistent compilation cache in this process (kernels compiling for over 1 s)."""
-    import jax
-
-    jax.config.update("jax_compilation_cache_dir", path or compilation_cache_dir())
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
-def _worker_group(group, cache: str):
-    use_compilation_cache(cache)
+def _worker_group(group, cache: str | None):
+    compile_cache.enable(cache)
     return run_group(group)
 
 
@@ -72,7 +67,7 @@ def ray_tasks(groups, workers: int | None = None, address: str | None = None) ->
     started = not ray.is_initialized()
     if started:
         path = os.pathsep.join(p for p in (_ROOT, os.environ.get("PYTHONPATH")) if p)
-        env = {"PYTHONPATH": path, "VMRRT_COMPILATION_CACHE": compilation_cache_dir()}
+        env = {"PYTHONPATH": path, compile_cache.ENV: compilation_cache_dir() or ""}
         kw = dict(num_cpus=int(workers)) if workers and address is None else {}
         ray.init(address=address, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env}, **kw)
     try:
@@ -102,4 +97,4 @@ def execute(groups, executor: str = "local", workers: int | None = None, address
     raise ValueError(f"unknown executor {executor!r}; expected one of {', '.join(EXECUTORS)}")
 
 
-__all__ = ["EXECUTORS", "compilation_cache_dir", "execute", "local", "process", "ray_tasks", "use_compilation_cache"]
+__all__ = ["EXECUTORS", "compilation_cache_dir", "execute", "local", "process", "ray_tasks"]
