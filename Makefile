@@ -30,7 +30,7 @@ test: system-deps $(STAMP)
 	$(PY) -m pytest -v --durations=30 -n 2 --dist loadgroup
 
 bench: $(STAMP)
-	$(PY) benchmarks/bench_world.py --quick
+	$(PY) benchmarks/run.py
 
 # Newest versions allowed by pyproject.toml in a scratch venv; the suite must pass there before
 # constraints.txt is rewritten from it (then `make test` reinstalls from the new pins).
