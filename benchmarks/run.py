@@ -111,12 +111,36 @@ def huber_reference(k: int, n_iter: int = 8, chunk: int = 64):
     return run
 
 
-def bench_fits(smoke: bool, repeats: int):
+def _interleaved(cells: dict, repeats: int) -> dict:
+    """{name: (min seconds, first call's seconds, min process CPU seconds)} of each ``cells[name]()``, the
+    repeats of all cells interleaved (a drifting load falls on each alike)."""
+    first, wall, cpu = {}, {name: [] for name in cells}, {name: [] for name in cells}
+    for name, fn in cells.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        first[name] = time.perf_counter() - t0
+    for _ in range(repeats):
+        for name, fn in cells.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(fn())
+            wall[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
+    return {name: (min(wall[name]), first[name], min(cpu[name])) for name in cells}
+
+
+def bench_fits(smoke: bool, repeats: int, baseline: str | None = None, memories=None):
+    """Tukey fits (and, with ``baseline``, the same call at that commit: before/after in one run) beside the
+    plain-JAX Huber IRLS reference, complete and gappy data."""
     from vmrrt.model_free.estimate import estimate_jacobians
     from vmrrt.model_free.memory import Memory
 
+    base = None
+    if baseline:
+        import baseline as baseline_mod
+
+        base = baseline_mod.load(baseline)
     B, k = (64, 16) if smoke else (4096, 32)
-    memories = [512] if smoke else [10_000, 1_000_000]
+    memories = memories or ([512] if smoke else [10_000, 1_000_000])
     rows = []
     for n in memories:
         for missing in (0.0, 0.3):
@@ -124,15 +148,19 @@ def bench_fits(smoke: bool, repeats: int):
             mem = Memory.from_samples(q, y)
             queries = jnp.asarray(q[np.random.default_rng(1).integers(0, n, B)] + 1e-3)
             cells = {"tukey": lambda: estimate_jacobians(mem, queries, k=k, estimator="tukey").J}
+            if base is not None:
+                base_est, base_mem = base
+                mem_b = base_mem.Memory.from_samples(q, y)
+                cells[f"tukey@{baseline}"] = lambda: base_est.estimate_jacobians(mem_b, queries, k=k, estimator="tukey").J
             if n <= 100_000 or smoke:  # the reference's brute force at 1e6 would take minutes per call
                 ref = huber_reference(k, chunk=min(64, B))
                 cells["huber_irls_reference"] = lambda: ref(mem.q, mem.y, queries)
-            for name, fn in cells.items():
-                t, first = _best(fn, repeats)
+            for name, (t, first, c) in _interleaved(cells, repeats).items():
                 rows.append(dict(kernel=name, B=B, memory=n, k=k, obstacle_missing=missing, seconds=t,
-                                 first_call_s=first, estimates_per_s=B / t))
+                                 first_call_s=first, cpu_seconds=c, estimates_per_s=B / t))
                 _line(rows[-1], "estimates_per_s")
-    return dict(estimator="tukey", n_subsets=16, n_iter=8, synthetic="20 % corrupted rows, 0.5 px noise"), rows
+    return dict(estimator="tukey", n_subsets=16, n_iter=8, synthetic="20 % corrupted rows, 0.5 px noise",
+                baseline=baseline, timing_order="repeats interleaved across kernels"), rows
 
 
 def bench_knn(smoke: bool, repeats: int):
@@ -239,6 +267,10 @@ def main(argv=None) -> dict:
     p.add_argument("--only", nargs="+", choices=sorted(BENCHES), default=None)
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--out", default=results_io.RESULTS, help="folder of the result files")
+    p.add_argument("--baseline", default=None, metavar="COMMIT",
+                   help="fits: also time that commit's estimate_jacobians in the same run (benchmarks/baseline.py)")
+    p.add_argument("--memories", type=int, nargs="+", default=None, help="fits: memory sizes (default 1e4 1e6)")
+    p.add_argument("--tag", default="", help="suffix of the result file names")
     a = p.parse_args(argv)
     repeats = a.repeats or (1 if a.smoke else 3)
     device, count = results_io.device()
@@ -249,12 +281,13 @@ def main(argv=None) -> dict:
         print(name, flush=True)
         begun = results_io.start()
         t0 = time.perf_counter()
-        settings, rows = BENCHES[name](a.smoke, repeats)
+        extra = dict(baseline=a.baseline, memories=a.memories) if name == "fits" else {}
+        settings, rows = BENCHES[name](a.smoke, repeats, **extra)
         wall = time.perf_counter() - t0
         settings = dict(settings, smoke=a.smoke, repeats=repeats, timing="min over repeats (wall), after a first call",
                         benchmark_wall_s=wall)
         obj = results_io.result(name, settings, rows, begun)
-        written[name] = results_io.write(os.path.join(a.out, f"{name}_{results_io.device_tag()}{'_smoke' if a.smoke else ''}.json"), obj)
+        written[name] = results_io.write(os.path.join(a.out, f"{name}_{results_io.device_tag()}{'_smoke' if a.smoke else ''}{a.tag}.json"), obj)
         print(f"  wrote {written[name]} ({wall:.1f} s)", flush=True)
     return written
 

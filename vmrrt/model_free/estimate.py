@@ -20,6 +20,11 @@ from vmrrt.model_free.memory import Memory, knn
 
 OUTLIER_THRESHOLD = 5.0  # standardised residual (pixel distance / scale) above which a reading is an outlier
 MAX_COND = 1e3  # neighbourhood condition number above which the estimate is flagged degenerate
+# Queries fitted together in one step of the batched call. Each robust fit's intermediates (per point and
+# minimal subset: normal equations, Cholesky factors, residuals) are materialised by XLA's CPU backend as
+# arrays over the whole chunk; 256 queries keep them near the caches (on this 2-core CPU, Tukey on complete
+# data: 22 % less time per fit than 1024, the same estimates bit for bit; on gappy data ~5 %).
+QUERY_CHUNK = 256
 
 
 @jax.tree_util.register_dataclass
@@ -149,7 +154,7 @@ def estimate_jacobians(
     n_subsets: int = 16,
     n_iter: int = 8,
     n_score: int = N_SCORE,
-    query_chunk: int = 1024,
+    query_chunk: int = QUERY_CHUNK,
     memory_chunk: int | None = None,
 ) -> Estimate:
     """Robust visual-motor Jacobians at ``B`` query configurations, in one compiled call.
@@ -172,7 +177,7 @@ def estimate_jacobians(
       n_score:     nearest valid neighbours whose median residual scores a minimal subset
       n_subsets:   random minimal subsets of the high-breakdown start
       n_iter:      IRLS iterations
-      query_chunk: queries processed together (bounds device memory)
+      query_chunk: queries processed together (bounds device memory; ``QUERY_CHUNK``, see there)
       memory_chunk: memory rows per kNN stage-1 step (None: all at once; see ``vmrrt.model_free.memory.knn``)
 
     Returns:
@@ -214,4 +219,4 @@ def estimate_jacobians(
                jnp.float32(min_scale))
 
 
-__all__ = ["Estimate", "MAX_COND", "OUTLIER_THRESHOLD", "estimate_jacobians", "estimate_one"]
+__all__ = ["Estimate", "MAX_COND", "OUTLIER_THRESHOLD", "QUERY_CHUNK", "estimate_jacobians", "estimate_one"]
