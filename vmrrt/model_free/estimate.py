@@ -22,8 +22,10 @@ OUTLIER_THRESHOLD = 5.0  # standardised residual (pixel distance / scale) above 
 MAX_COND = 1e3  # neighbourhood condition number above which the estimate is flagged degenerate
 # Queries fitted together in one step of the batched call. Each robust fit's intermediates (per point and
 # minimal subset: normal equations, Cholesky factors, residuals) are materialised by XLA's CPU backend as
-# arrays over the whole chunk; 256 queries keep them near the caches (on this 2-core CPU, Tukey on complete
-# data: 22 % less time per fit than 1024, the same estimates bit for bit; on gappy data ~5 %).
+# arrays over the whole chunk; 256 queries keep them nearer the caches, with the same estimates bit for bit.
+# On this shared 2-core CPU (Tukey, memory 1e4, K = 32, repeats interleaved against 1024): 22-26 % less time
+# per fit on complete data in two runs at B = 2048-4096, 2 % in benchmarks/results/fits_cpu.json (B = 4096,
+# load 5-7.6); 4-5 % on gappy data.
 QUERY_CHUNK = 256
 
 
