@@ -20,6 +20,13 @@ from vmrrt.model_free.memory import Memory, knn
 
 OUTLIER_THRESHOLD = 5.0  # standardised residual (pixel distance / scale) above which a reading is an outlier
 MAX_COND = 1e3  # neighbourhood condition number above which the estimate is flagged degenerate
+# Queries fitted together in one step of the batched call. Each robust fit's intermediates (per point and
+# minimal subset: normal equations, Cholesky factors, residuals) are materialised by XLA's CPU backend as
+# arrays over the whole chunk; 256 queries keep them nearer the caches, with the same estimates bit for bit.
+# On this shared 2-core CPU (Tukey, memory 1e4, K = 32, repeats interleaved against 1024): 22-26 % less time
+# per fit on complete data in two runs at B = 2048-4096, 2 % in benchmarks/results/fits_cpu.json (B = 4096,
+# load 5-7.6); 4-5 % on gappy data.
+QUERY_CHUNK = 256
 
 
 @jax.tree_util.register_dataclass
@@ -149,7 +156,7 @@ def estimate_jacobians(
     n_subsets: int = 16,
     n_iter: int = 8,
     n_score: int = N_SCORE,
-    query_chunk: int = 1024,
+    query_chunk: int = QUERY_CHUNK,
     memory_chunk: int | None = None,
 ) -> Estimate:
     """Robust visual-motor Jacobians at ``B`` query configurations, in one compiled call.
@@ -172,7 +179,7 @@ def estimate_jacobians(
       n_score:     nearest valid neighbours whose median residual scores a minimal subset
       n_subsets:   random minimal subsets of the high-breakdown start
       n_iter:      IRLS iterations
-      query_chunk: queries processed together (bounds device memory)
+      query_chunk: queries processed together (bounds device memory; ``QUERY_CHUNK``, see there)
       memory_chunk: memory rows per kNN stage-1 step (None: all at once; see ``vmrrt.model_free.memory.knn``)
 
     Returns:
@@ -214,4 +221,4 @@ def estimate_jacobians(
                jnp.float32(min_scale))
 
 
-__all__ = ["Estimate", "MAX_COND", "OUTLIER_THRESHOLD", "estimate_jacobians", "estimate_one"]
+__all__ = ["Estimate", "MAX_COND", "OUTLIER_THRESHOLD", "QUERY_CHUNK", "estimate_jacobians", "estimate_one"]
