@@ -39,7 +39,7 @@ from vmrrt.model_free.geometry import border_distance, delivered
 from vmrrt.model_free.jacobian import fit
 from vmrrt.model_free.memory import Memory, knn
 
-KAPPA = 1.0  # sigma in units of the fit's residual scale
+KAPPA = 0.5  # sigma in units of the fit's residual scale
 GAMMA = 0.02  # sigma per px of the point's travel from its data (experiments/occlusion_recall.py)
 MAX_SIGMA_PX = 200.0  # larger uncertainty: no prediction
 K = 16  # neighbours per point's fit

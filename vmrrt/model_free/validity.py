@@ -55,10 +55,11 @@ UNBOUNDED = 1.0e6  # margin of a constraint that does not apply (no obstacle, no
 DEFAULT_MIN_SINGULAR = 1.0  # px/rad; smallest singular value of the target Jacobian
 CPU_CHUNK = 1024  # examples per sequential chunk on CPU (measured: 2.5x faster than one vmap at B=1e5)
 ACCELERATOR_CHUNK = 1 << 20  # on GPU/TPU one wide vmap is best; chunks only bound the memory
-# Radius of an obstacle point at or beyond the image border (a prediction), px per px of
-# PREDICTED_BAND_PX - border distance. Measured on the flagship and 5 variants
-# (experiments/occlusion_recall.py): linear extrapolation errors of a corner stay below
-# this fraction of how far it lies outside the image; the band covers points about to leave it.
+# Radius of an obstacle point beyond the image border (it can only be a prediction), px per px of
+# PREDICTED_BAND_PX - border distance: the planner's node predictions carry no sigma of their own
+# (vmrrt.model_free.obstacle.inherit), so the disc grows with how far outside the point was carried.
+# A band > 0 would also widen delivered points near the border. Not calibrated on its own: graded
+# only together with the memory predictions' o_sigma (experiments/occlusion_recall.py).
 PREDICTED_BAND_PX = 0.0
 PREDICTED_GROWTH = 0.1
 
