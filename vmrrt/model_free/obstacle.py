@@ -61,7 +61,7 @@ def predict_points(key, dq, y, valid, o_query, i, estimator="tukey", kappa=KAPPA
       y:       their readings of the obstacle points, px                (K, 2 nob)
       valid:   the neighbour is real                                    (K,)
       o_query: the query's own obstacle readings, NaN = not delivered   (nob, 2)
-      i:       the point predicted (static)
+      i:       the point predicted (an int, or traced)
 
     Returns:
       prediction (2,), sigma () px, ok () (>= nq + 1 neighbours)
