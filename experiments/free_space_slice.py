@@ -6,11 +6,6 @@ image-space occlusion with the safety margin). Right: ground truth from the worl
 point hidden in 3D by the obstacle, a target point out of view, joint limits). Start and goal
 keyframes are marked when they lie on the slice. Writes a PNG and a JSON summary.
 
-Issue 20: a middle panel shows the new decision, where the obstacle points the camera did not
-deliver are predicted from a memory of ``--memory`` readings near the start-goal region
-(``vmrrt.model_free.obstacle.predict_obstacle``), each a disc of its uncertainty; the left panel
-is the old rule (fewer than 3 delivered obstacle points: undecidable, occupied).
-
     python experiments/free_space_slice.py                       # J1 x J2 of the flagship scene
     python experiments/free_space_slice.py --joints 0 3 --n 160
 """
@@ -32,8 +27,6 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from vmrrt.world.scene import load_scene  # noqa: E402
 from vmrrt.types import Reason  # noqa: E402
-from vmrrt.model_free import obstacle  # noqa: E402
-from vmrrt.model_free.memory import Memory  # noqa: E402
 from vmrrt.model_free.validity import UNDECIDED_PX, check_points  # noqa: E402
 from vmrrt.world.camera import World  # noqa: E402
 from vmrrt.world.grade import target_in_view  # noqa: E402
@@ -125,7 +118,6 @@ def main(argv=None):
     p.add_argument("--margin-px", type=float, default=5.0)
     p.add_argument("--margin-rad", type=float, default=0.05)
     p.add_argument("--min-obstacle", type=int, default=3, help="fewest delivered obstacle points that decide occlusion")
-    p.add_argument("--memory", type=int, default=8192, help="memory readings for the predicted obstacle points")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(ROOT, "results", "free_space_slice.png"))
     a = p.parse_args(argv)
@@ -147,23 +139,11 @@ def main(argv=None):
     res = check_points(spec, q, y, J=J, margin_px=a.margin_px, margin_rad=a.margin_rad, min_obstacle=a.min_obstacle)
     planner = np.asarray(res.reasons)
     truth = ground_truth(world, q, a.margin_rad)
-    from vmrrt.world.occlusion_truth import sample_in_view
-
-    rng = np.random.default_rng(a.seed)
-    qm = np.concatenate([sample_in_view(scene, world, rng, 1024, 1024) for _ in range(-(-a.memory // 1024) + 2)])[: a.memory]
-    ym = np.concatenate([np.asarray(world.observe(jax.random.key(a.seed + 1), qm[i: i + 1024]).y)
-                         for i in range(0, len(qm), 1024)])
-    yp, sig = obstacle.predict_obstacle(spec, Memory.from_samples(qm, ym), q, y, estimator="ls")
-    res_new = check_points(spec, q, yp, J=J, margin_px=a.margin_px, margin_rad=a.margin_rad,
-                           min_obstacle=a.min_obstacle, o_sigma=sig)
-    new = np.asarray(res_new.reasons)
 
     cmap = ListedColormap([c for _, c in CLASSES])
-    fig, axes = plt.subplots(1, 3, figsize=(20, 5.4), sharey=True, constrained_layout=True)
-    titles = (f"old rule: >= {a.min_obstacle} delivered obstacle pts ({a.margin_px:g} px, {a.margin_rad:g} rad)",
-              f"issue 20: undelivered corners predicted ({len(qm)} readings)", "ground truth (3D ray casting)")
-    classes = (classify(planner, np.asarray(res.occlusion_margin) == UNDECIDED_PX),
-               classify(new, np.asarray(res_new.occlusion_margin) == UNDECIDED_PX), classify(truth))
+    fig, axes = plt.subplots(1, 2, figsize=(14, 5.4), sharey=True, constrained_layout=True)
+    titles = (f"planner: image-space validity ({a.margin_px:g} px, {a.margin_rad:g} rad, >= {a.min_obstacle} obstacle pts)", "ground truth (3D ray casting)")
+    classes = (classify(planner, np.asarray(res.occlusion_margin) == UNDECIDED_PX), classify(truth))
     for ax, cls, title in zip(axes, classes, titles):
         ax.imshow(cls.reshape(shape), origin="lower", cmap=cmap, vmin=-0.5, vmax=len(CLASSES) - 0.5,
                   extent=(r0[0], r0[1], r1[0], r1[1]), aspect="auto", interpolation="nearest")
@@ -188,18 +168,13 @@ def main(argv=None):
 
     occ_true = (truth & Reason.OCCLUSION) != 0
     flagged = (planner & (Reason.OCCLUSION | Reason.MISSING)) != 0
-    flagged_new = (new & (Reason.OCCLUSION | Reason.MISSING)) != 0
     summary = dict(
         scene=scene.name, joints=[j0, j1], n=a.n, seed=a.seed, margin_px=a.margin_px, margin_rad=a.margin_rad,
         min_obstacle=a.min_obstacle,
         device=str(jax.devices()[0]),
         ranges=[list(map(float, r0)), list(map(float, r1))],
         planner_fraction={n: float(np.mean(classes[0] == k)) for k, (n, _) in enumerate(CLASSES)},
-        new_fraction={n: float(np.mean(classes[1] == k)) for k, (n, _) in enumerate(CLASSES)},
-        truth_fraction={n: float(np.mean(classes[2] == k)) for k, (n, _) in enumerate(CLASSES)},
-        memory=int(len(qm)),
-        missed_occlusions_new=int(np.sum(occ_true & ~flagged_new)),
-        truly_free_called_free=dict(old=int(np.sum((truth == 0) & (planner == 0))), new=int(np.sum((truth == 0) & (new == 0)))),
+        truth_fraction={n: float(np.mean(classes[1] == k)) for k, (n, _) in enumerate(CLASSES)},
         missed_occlusions=int(np.sum(occ_true & ~flagged)),
         truly_free=int(np.sum(truth == 0)),
         truly_free_flagged_by=dict(

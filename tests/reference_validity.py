@@ -39,46 +39,6 @@ def signed_distance(a, b) -> float:
     return -float(boundary.distance(Point(0.0, 0.0)))
 
 
-def support_distance(a, b, radius, n_axes: int = 20000, n_fine: int = 4000) -> float:
-    """max over unit axes n of min_i n.a_i - max_j (n.b_j + r_j): the signed distance between conv(a)
-    and the hull of the discs (b_j, r_j) (the distance when apart, minus the penetration depth when
-    overlapping), float64, delivered points only: ``n_axes`` evenly spaced axes, then ``n_fine`` more
-    within two spacings of the best. The gap has kinks (support points swap), so its error is linear
-    in the final spacing: ~ extent * 4 pi / (n_axes * n_fine) < 1e-4 px here."""
-    a = np.asarray(a, np.float64)
-    b, r = np.asarray(b, np.float64), np.asarray(radius, np.float64)
-    keep_a = np.isfinite(a).all(1)
-    keep_b = np.isfinite(b).all(1)
-    a, b, r = a[keep_a], b[keep_b], r[keep_b]
-    if len(a) == 0 or len(b) == 0:
-        return np.inf
-
-    def gaps(th):
-        n = np.stack([np.cos(th), np.sin(th)], 1)
-        return np.min(n @ a.T, 1) - np.max(n @ b.T + r[None], 1)  # every axis at once
-
-    th = np.linspace(0.0, 2 * np.pi, n_axes, endpoint=False)
-    g = gaps(th)
-    step = 2 * np.pi / n_axes
-    fine = th[np.argmax(g)] + np.linspace(-2 * step, 2 * step, n_fine)
-    return float(max(g.max(), gaps(fine).max()))
-
-
-def obstacle_radius(o, image_size, band, growth, o_sigma=None):
-    """growth * max(band - border distance, 0) (+ o_sigma) per delivered point, 0 for NaN ones."""
-    w, h = image_size
-    out = []
-    for k, (u, v) in enumerate(np.asarray(o, np.float64)):
-        if not (np.isfinite(u) and np.isfinite(v)):
-            out.append(0.0)
-            continue
-        r = growth * max(band - min(u, w - u, v, h - v), 0.0)
-        if o_sigma is not None and np.isfinite(o_sigma[k]):
-            r += float(o_sigma[k])
-        out.append(r)
-    return np.array(out)
-
-
 def joint_margin(q, q_low, q_high) -> float:
     m = np.inf
     for j in range(len(q)):
@@ -103,12 +63,8 @@ def singular_margin(J) -> float:
     return float(np.linalg.svd(J, compute_uv=False)[min(J.shape) - 1])
 
 
-def check_point(spec, q, y, J=None, margin_px=5.0, margin_rad=0.05, min_singular=1.0, band=0.0, growth=0.0,
-                o_sigma=None) -> dict:
-    """Margins and reason bits of one point, following the rules in vmrrt.validity's docstring.
-
-    ``band``, ``growth``: ``vmrrt.model_free.validity.PREDICTED_BAND_PX`` and ``PREDICTED_GROWTH``
-    (an obstacle point near or beyond the border is a disc); ``o_sigma`` the predictions' own radii."""
+def check_point(spec, q, y, J=None, margin_px=5.0, margin_rad=0.05, min_singular=1.0) -> dict:
+    """Margins and reason bits of one point, following the rules in vmrrt.validity's docstring."""
     pts = np.asarray(y, np.float64).reshape(spec.npts, 2)
     s, o = pts[: spec.ntarget], pts[spec.ntarget :]
     n_s = len(delivered_points(s))
@@ -121,8 +77,7 @@ def check_point(spec, q, y, J=None, margin_px=5.0, margin_rad=0.05, min_singular
     elif n_o < 3 or n_s == 0:
         occ = UNDECIDED_PX
     else:
-        r = obstacle_radius(o, spec.image_size, band, growth, o_sigma)
-        occ = support_distance(s, o, r) if np.any(r > 0) else signed_distance(s, o)
+        occ = signed_distance(s, o)
     sig = UNBOUNDED if J is None else singular_margin(np.asarray(J)[: spec.ns])
     reasons = 0
     if jm < margin_rad:

@@ -19,7 +19,6 @@ from vmrrt.model_free.validity import UNBOUNDED, UNDECIDED_PX, check_edges, chec
 SPEC = Spec(q_low=(-2.6, -2.0, -2.8, -0.9), q_high=(2.6, 2.0, 2.8, 3.1), image_size=(640, 480), ntarget=4, nobstacle=8)
 _PX_TOL = 1e-3  # float32 pixel coordinates < 1e3 (the issue's bar for the signed distance)
 _RAD_TOL = 1e-6  # float32 angles of a few rad
-_DISC_TOL = 1e-2  # float32 hull arithmetic on coordinates up to ~1e3 px (the float64 reference is within 1e-4)
 _SIG_RTOL = 1e-4  # float32 one-sided Jacobi: error ~1e-7 sigma_max (sigma_max ~ 300 here)
 
 
@@ -56,14 +55,10 @@ def test_check_points_matches_reference(with_J):
     got = jax.tree.map(np.asarray, check_points(SPEC, q, y, J=J, margin_px=5.0, margin_rad=0.05, min_singular=1.0))
     n_reasons = np.zeros(6, int)
     for k in range(len(q)):
-        r = ref.check_point(SPEC, q[k], y[k], None if J is None else J[k], 5.0, 0.05, 1.0,
-                            validity.PREDICTED_BAND_PX, validity.PREDICTED_GROWTH)
+        r = ref.check_point(SPEC, q[k], y[k], None if J is None else J[k], 5.0, 0.05, 1.0)
         assert got.joint_margin[k] == pytest.approx(r["joint_margin"], abs=_RAD_TOL)
         assert got.fov_margin[k] == pytest.approx(r["fov_margin"], abs=_PX_TOL)
-        if r["occlusion_margin"] >= 0 or not validity.PREDICTED_GROWTH:
-            assert got.occlusion_margin[k] == pytest.approx(r["occlusion_margin"], abs=_DISC_TOL)
-        else:  # overlapping discs: the kernel's margin is a lower bound of the depth
-            assert got.occlusion_margin[k] <= r["occlusion_margin"] + _DISC_TOL
+        assert got.occlusion_margin[k] == pytest.approx(r["occlusion_margin"], abs=_PX_TOL)
         assert got.singular_margin[k] == pytest.approx(r["singular_margin"], rel=_SIG_RTOL, abs=1e-4)
         assert got.n_obstacle[k] == r["n_obstacle"]
         if not _near_threshold(r, 5.0, 0.05, 1.0):
@@ -288,9 +283,102 @@ def test_chunked_batches_equal_one_vmap(monkeypatch):
 FLAGSHIP = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes", "wam_occlusion.xml")
 N_PER_SCENE = 384  # 6 scenes -> >= 2000 configurations with the whole target in view
 N_VARIANTS = 5
-from vmrrt.world.occlusion_truth import (polygon_hidden_by_obstacle as _polygon_hidden_by_obstacle,  # noqa: E402
-                                        sample_in_view as _sample_in_view,
-                                        target_hidden_by_obstacle as _target_hidden_by_obstacle)
+GRID = 16  # ray grid over the target's feature polygon: GRID * (GRID + 1) / 2 rays per fan triangle
+
+
+def _polygon_grid(p, n=GRID):
+    """Points covering the convex hull of coplanar 3D points p (k, 3): a barycentric grid per fan triangle."""
+    from scipy.spatial import ConvexHull
+
+    c = p.mean(0)
+    _, _, vt = np.linalg.svd(p - c)
+    hv = ConvexHull((p - c) @ vt[:2].T).vertices
+    s, t = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    keep = s + t <= 1
+    s, t = s[keep][:, None], t[keep][:, None]
+    o = p[hv[0]]
+    return np.concatenate([o + s * (p[hv[i]] - o) + t * (p[hv[i + 1]] - o) for i in range(1, len(hv) - 1)])
+
+
+def _polygon_hidden_by_obstacle(scene, q, n=GRID):
+    """Per configuration: does the obstacle hide any point of the target's feature polygon? (B,) bool.
+
+    Exact ray-box (slab) intersection against the obstacle's box geoms posed by C MuJoCo;
+    the same rule as the world's rays: hidden iff 0 <= t < 1 - OCCLUSION_EPS.
+    """
+    import mujoco
+    from vmrrt.world.camera import OCCLUSION_EPS
+
+    m, d = scene.model, mujoco.MjData(scene.model)
+    from vmrrt.world.camera import RAY_GROUPS
+
+    # the geoms the world's rays see (the markers of the rendered camera, group 3, are not among them)
+    boxes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == scene.obstacle_body and RAY_GROUPS[m.geom_group[g]]]
+    assert boxes and all(m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in boxes), "obstacle must be boxes"
+    out = np.zeros(len(q), bool)
+    for i, qi in enumerate(np.asarray(q, np.float64)):
+        d.qpos[:] = scene.qpos_default
+        d.qpos[: len(qi)] = qi
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        cam = d.cam_xpos[scene.camera_id].copy()
+        pts = _polygon_grid(d.site_xpos[scene.site_ids[: scene.spec.ntarget]], n)
+        for g in boxes:
+            R, size = d.geom_xmat[g].reshape(3, 3), m.geom_size[g]
+            o, v = (cam - d.geom_xpos[g]) @ R, (pts - cam) @ R
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t1, t2 = (-size - o) / v, (size - o) / v
+            t_in, t_out = np.nanmax(np.minimum(t1, t2), 1), np.nanmin(np.maximum(t1, t2), 1)
+            out[i] |= bool(np.any((t_out >= np.maximum(t_in, 0.0)) & (t_in < 1.0 - OCCLUSION_EPS)))
+    return out
+
+
+def _target_hidden_by_obstacle(scene, q):
+    """Per configuration and target point: hidden by the obstacle? The world's rule, cast by C
+    ``mj_ray`` (hidden iff 0 <= dist < 1 - OCCLUSION_EPS, hit geom on the obstacle body). (B, nt)."""
+    import mujoco
+    from vmrrt.world.camera import OCCLUSION_EPS, RAY_GROUPS
+
+    m, d = scene.model, mujoco.MjData(scene.model)
+    groups, gid = np.array(RAY_GROUPS, np.uint8), np.zeros(1, np.int32)
+    out = np.zeros((len(q), scene.spec.ntarget), bool)
+    for i, qi in enumerate(np.asarray(q, np.float64)):
+        d.qpos[:] = scene.qpos_default
+        d.qpos[: len(qi)] = qi
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        cam = d.cam_xpos[scene.camera_id].copy()
+        for k, site in enumerate(scene.site_ids[: scene.spec.ntarget]):
+            dist = mujoco.mj_ray(m, d, cam, d.site_xpos[site] - cam, groups, 1, -1, gid)
+            out[i, k] = 0 <= dist < 1 - OCCLUSION_EPS and m.geom_bodyid[gid[0]] == scene.obstacle_body
+    return out
+
+
+def _target_in_view(spec, f):
+    w, h = spec.image_size
+    p = np.asarray(f).reshape(len(f), spec.npts, 2)[:, : spec.ntarget]
+    return np.all(np.isfinite(p).all(-1) & (p[..., 0] >= 0) & (p[..., 0] <= w) & (p[..., 1] >= 0) & (p[..., 1] <= h), 1)
+
+
+def _sample_in_view(scene, world, rng, n, batch):
+    """n configurations with every target point in view: broad proposals (around the start-goal
+    line and uniform in the limits), then perturbations around half occluded, half clear seeds.
+    Every world call has ``batch`` rows, so each world function compiles once."""
+    spec = scene.spec
+    lo, hi = spec.limits
+    t = rng.uniform(-0.3, 1.3, (batch // 2, 1))
+    line = scene.start_q + t * (scene.goal_q - scene.start_q) + rng.normal(0, 0.3, (batch // 2, spec.nq))
+    q1 = np.clip(np.concatenate([line, rng.uniform(lo, hi, (batch - len(line), spec.nq))]), lo, hi).astype(np.float32)
+    q1 = q1[_target_in_view(spec, world.features(q1))]
+    assert len(q1) > 10, f"{scene.name}: the target is almost never in view; the sampler needs a look"
+    occluded = _polygon_hidden_by_obstacle(scene, q1, n=6)
+    groups = [np.flatnonzero(occluded), np.flatnonzero(~occluded)]
+    seeds = np.concatenate([rng.choice(g, batch // 2) for g in groups if len(g)])
+    q2 = np.clip(q1[seeds] + rng.normal(0, 0.08, (len(seeds), spec.nq)), lo, hi)
+    q2 = np.concatenate([q2, np.repeat(q2[:1], batch - len(q2), 0)]).astype(np.float32)
+    q2 = q2[_target_in_view(spec, world.features(q2))]
+    q = np.concatenate([q2, q1])
+    return q[rng.permutation(len(q))[:n]]
 
 
 def _grade(scene, seed, n=N_PER_SCENE, batch=1024, margin_px=5.0):

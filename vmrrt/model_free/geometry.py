@@ -94,30 +94,8 @@ def _pair_normals(p: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.stack([-d[:, 1], d[:, 0]], axis=-1), ok
 
 
-def _tangent_normals(p: jax.Array, r: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Normals of both outer tangents of each pair of discs (p_i, r_i), (p_j, r_j): (2 npairs, 2), (2 npairs,).
-
-    ``n = ±c p̂ + s d̂`` with ``d = p_j - p_i``, ``s = (r_i - r_j) / |d|``, ``c = sqrt(1 - s^2)``, so that
-    ``n.p_i + r_i = n.p_j + r_j`` (the tangent's support line); with equal radii, the pair normals.
-    Pairs where one disc holds the other (``|s| >= 1``) give no axis.
-    """
-    i, j = _pairs(p.shape[0])
-    d = p[j] - p[i]
-    L2 = jnp.sum(d * d, axis=-1)
-    ok = mask[i] & mask[j] & (L2 > _EPS)
-    L = jnp.sqrt(jnp.where(ok, L2, 1.0))
-    dh = d / L[:, None]
-    ph = jnp.stack([-dh[:, 1], dh[:, 0]], axis=-1)
-    sn = (r[i] - r[j]) / L
-    ok = ok & (jnp.abs(sn) < 1.0)
-    c = jnp.sqrt(jnp.where(ok, 1.0 - sn * sn, 1.0))
-    n = jnp.concatenate([c[:, None] * ph + sn[:, None] * dh, -c[:, None] * ph + sn[:, None] * dh])
-    return n, jnp.concatenate([ok, ok])
-
-
 def signed_distance(
-    a: jax.Array, b: jax.Array, a_mask: jax.Array | None = None, b_mask: jax.Array | None = None,
-    b_radius: jax.Array | None = None,
+    a: jax.Array, b: jax.Array, a_mask: jax.Array | None = None, b_mask: jax.Array | None = None
 ) -> jax.Array:
     """Signed distance between conv(a) and conv(b) over their delivered points.
 
@@ -127,19 +105,11 @@ def signed_distance(
     segment, a polygon). A point is taken when its coordinates are finite and
     its mask (default all True) is set.
 
-    With ``b_radius``, b's points are discs (an uncertain, predicted point: somewhere within
-    its radius) and the result is a lower bound of the signed distance between conv(a) and
-    the hull of the discs: each axis's gap is taken against ``max_j (n.b_j + r_j)``, which
-    is a lower bound for any unit axis. Apart, it is exact: b's pair normals become the normals
-    of the discs' outer tangents (``_tangent_normals``) and the directions ``a_i - b_j`` cover
-    the arcs. Never above ``signed_distance(a, b)``, never below it minus ``max r``.
-
     Args:
       a:      first point set, NaN pair = not delivered           (na, 2)
       b:      second point set, NaN pair = not delivered          (nb, 2)
       a_mask: optional extra mask of a's points                   (na,)
       b_mask: optional extra mask of b's points                   (nb,)
-      b_radius: optional radius >= 0 of each of b's points        (nb,)
 
     Returns:
       signed distance, in the units of the points; +inf when either set has
@@ -158,16 +128,15 @@ def signed_distance(
     ref = jnp.sum(jnp.where(am[:, None], a, 0.0), 0) / jnp.maximum(jnp.sum(am), 1)
     a = jnp.where(am[:, None], a - ref, 0.0)
     b = jnp.where(bm[:, None], b - ref, 0.0)
-    r = jnp.zeros(b.shape[0], b.dtype) if b_radius is None else jnp.where(bm, jnp.asarray(b_radius, b.dtype), 0.0)
     big = jnp.inf
 
-    def extent(axes):  # min/max of the projections of a and b (b's discs) on each axis, (k,) each
+    def extent(axes):  # min/max of the projections of a and b on each axis, (k,) each
         pa, pb = axes @ a.T, axes @ b.T
         return (jnp.min(jnp.where(am, pa, big), 1), jnp.max(jnp.where(am, pa, -big), 1),
-                jnp.min(jnp.where(bm, pb - r, big), 1), jnp.max(jnp.where(bm, pb + r, -big), 1))
+                jnp.min(jnp.where(bm, pb, big), 1), jnp.max(jnp.where(bm, pb, -big), 1))
 
     na, oka = _pair_normals(a, am)
-    nb, okb = _pair_normals(b, bm) if b_radius is None else _tangent_normals(b, r, bm)
+    nb, okb = _pair_normals(b, bm)
     normals, ok_n = jnp.concatenate([na, nb]), jnp.concatenate([oka, okb])
     a_lo, a_hi, b_lo, b_hi = extent(normals)
     gap_n = jnp.where(ok_n, jnp.maximum(a_lo - b_hi, b_lo - a_hi), -big)  # both signs of each normal
@@ -177,8 +146,7 @@ def signed_distance(
     gap_d = jnp.where(ok_d, a_lo - b_hi, -big)
     sd = jnp.maximum(jnp.max(gap_n, initial=-big), jnp.max(gap_d, initial=-big))
     # No valid axis at all: every delivered point of a coincides with every one of b.
-    sd = jnp.where(jnp.any(ok_n) | jnp.any(ok_d), sd, 0.0) if b_radius is None else \
-        jnp.where(jnp.any(ok_n) | jnp.any(ok_d), sd, -jnp.max(r))
+    sd = jnp.where(jnp.any(ok_n) | jnp.any(ok_d), sd, 0.0)
     return jnp.where(jnp.any(am) & jnp.any(bm), sd, jnp.inf)
 
 

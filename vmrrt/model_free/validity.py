@@ -9,17 +9,9 @@ A visual-motor point ``(q, y)`` is free when every margin clears its safety marg
   hull of the delivered target points and the hull of the delivered obstacle
   points, px (negative = overlap, by the penetration depth). A hidden corner of a
   convex obstacle lies inside its outline, so the delivered corners' hull is the
-  outline; with fewer than 3 obstacle points occlusion cannot be decided and the
-  point is ``OCCLUSION``. The test cannot know depth order, so it is conservative:
-  an obstacle behind the target still counts. Obstacle points may be *predicted*
-  (issue 20: ``vmrrt.model_free.obstacle`` fills readings a camera could not deliver
-  from the local model of data where it did, beyond the image border included): they
-  count as points, each a disc whose radius grows with its uncertainty, so the margin
-  is a lower bound against every obstacle outline the predictions allow. A point on or
-  beyond the image border, or within ``PREDICTED_BAND_PX`` of it, can only be a
-  prediction (or about to leave the image along an edge): its radius is
-  ``PREDICTED_GROWTH * (PREDICTED_BAND_PX - border distance)``, plus any explicit
-  ``o_sigma`` the prediction comes with;
+  outline; with fewer than 3 delivered obstacle points occlusion cannot be decided
+  and the point is ``OCCLUSION``. The test cannot know depth order, so it is
+  conservative: an obstacle behind the target still counts;
 * conditioning: the smallest singular value of the target rows of the local
   Jacobian, px/rad, when one is given.
 
@@ -55,13 +47,6 @@ UNBOUNDED = 1.0e6  # margin of a constraint that does not apply (no obstacle, no
 DEFAULT_MIN_SINGULAR = 1.0  # px/rad; smallest singular value of the target Jacobian
 CPU_CHUNK = 1024  # examples per sequential chunk on CPU (measured: 2.5x faster than one vmap at B=1e5)
 ACCELERATOR_CHUNK = 1 << 20  # on GPU/TPU one wide vmap is best; chunks only bound the memory
-# Radius of an obstacle point beyond the image border (it can only be a prediction), px per px of
-# PREDICTED_BAND_PX - border distance: the planner's node predictions carry no sigma of their own
-# (vmrrt.model_free.obstacle.inherit), so the disc grows with how far outside the point was carried.
-# A band > 0 would also widen delivered points near the border. Not calibrated on its own: graded
-# only together with the memory predictions' o_sigma (experiments/occlusion_recall.py).
-PREDICTED_BAND_PX = 0.0
-PREDICTED_GROWTH = 0.1
 
 
 
@@ -162,49 +147,23 @@ def fov_margin(s: jax.Array, image_size: tuple[int, int]) -> jax.Array:
     return jnp.min(jnp.where(delivered(s), border_distance(s, image_size), UNBOUNDED))
 
 
-def obstacle_radius(o: jax.Array, image_size: tuple[int, int] | None, o_sigma: jax.Array | None = None) -> jax.Array:
-    """Uncertainty radius of each obstacle point, px: ``PREDICTED_GROWTH * max(PREDICTED_BAND_PX - d, 0)``
-    (``d``: distance to the image border, negative outside) plus ``o_sigma``; 0 for NaN points.
-
-    Args:
-      o:          obstacle points, NaN pair = unknown                 (nob, 2)
-      image_size: (W, H), static; None: no border term
-      o_sigma:    the predictions' own uncertainty, px, or None       (nob,)
-
-    Returns:
-      radius, px                                                      (nob,)
-    """
-    r = jnp.zeros(o.shape[0], o.dtype)
-    if image_size is not None:
-        bd = border_distance(jnp.where(delivered(o)[:, None], o, 0.0), image_size)
-        r = PREDICTED_GROWTH * jnp.maximum(PREDICTED_BAND_PX - bd, 0.0)
-    if o_sigma is not None:
-        r = r + jnp.where(jnp.isfinite(o_sigma), o_sigma, 0.0)
-    return jnp.where(delivered(o), r, 0.0)
-
-
-def occlusion_margin(s: jax.Array, o: jax.Array, min_obstacle=3, image_size=None, o_sigma=None
-                     ) -> tuple[jax.Array, jax.Array]:
-    """Signed distance between the target's hull and the obstacle's (predicted points as discs).
+def occlusion_margin(s: jax.Array, o: jax.Array, min_obstacle=3) -> tuple[jax.Array, jax.Array]:
+    """Signed distance between the target's and the obstacle's image hulls.
 
     Args:
       s:            target points, NaN pair = missing              (nt, 2)
-      o:            obstacle points, delivered or predicted, NaN pair = unknown (nob, 2)
-      min_obstacle: fewest obstacle points that decide             ()
-      image_size:   (W, H), static: points near or beyond the border are discs
-                    (``obstacle_radius``); None: every point exact (the old rule)
-      o_sigma:      the predictions' own uncertainty, px, or None  (nob,)
+      o:            obstacle points, NaN pair = not delivered      (nob, 2)
+      min_obstacle: fewest delivered obstacle points that decide   ()
 
     Returns:
-      margin, px (a lower bound): ``UNDECIDED_PX`` when no target point or fewer than
-      ``min_obstacle`` obstacle points are known; ``UNBOUNDED`` when none can be ()
-      known obstacle points, int32                                  ()
+      margin, px: ``UNDECIDED_PX`` when no target point or fewer than
+      ``min_obstacle`` obstacle points are delivered; ``UNBOUNDED`` when none can be ()
+      delivered obstacle points, int32                              ()
     """
     if o.shape[0] == 0:
         return jnp.asarray(UNBOUNDED, s.dtype), jnp.int32(0)
     n_ob = jnp.sum(delivered(o)).astype(jnp.int32)
-    radius = None if image_size is None and o_sigma is None else obstacle_radius(o, image_size, o_sigma)
-    sd = signed_distance(s, o, b_radius=radius)
+    sd = signed_distance(s, o)
     sd = jnp.where(n_ob > 0, sd, UNBOUNDED)  # min_obstacle = 0 and nothing seen: nothing hides the target
     return jnp.where((n_ob >= min_obstacle) & jnp.any(delivered(s)), sd, UNDECIDED_PX), n_ob
 
@@ -222,7 +181,7 @@ def singular_margin(J: jax.Array) -> jax.Array:
     return jnp.where(finite, smallest_singular_value(jnp.where(finite, J, 0.0)), 0.0)
 
 
-def check_point(spec: Spec, q, y, J, th: Thresholds, o_sigma=None) -> PointValidity:
+def check_point(spec: Spec, q, y, J, th: Thresholds) -> PointValidity:
     """Margins, validity and reasons of one visual-motor point (unbatched kernel).
 
     Args:
@@ -231,7 +190,6 @@ def check_point(spec: Spec, q, y, J, th: Thresholds, o_sigma=None) -> PointValid
       y:            readings, NaN pair = not delivered             (ny,)
       J:            local Jacobian or None                         (ny, nq) or (ns, nq)
       th:           the safety margins
-      o_sigma:      uncertainty of predicted obstacle points, px, or None (nob,)
 
     Returns:
       PointValidity with scalar fields.
@@ -241,7 +199,7 @@ def check_point(spec: Spec, q, y, J, th: Thresholds, o_sigma=None) -> PointValid
     missing = ~jnp.all(delivered(s))
     jm = joint_margin(q, lo, hi)
     fov = fov_margin(s, spec.image_size)
-    occ, n_ob = occlusion_margin(s, o, th.min_obstacle, spec.image_size, o_sigma)
+    occ, n_ob = occlusion_margin(s, o, th.min_obstacle)
     sig = jnp.asarray(UNBOUNDED, q.dtype) if J is None else singular_margin(J[: spec.ns])
     bit = lambda flag, r: jnp.where(flag, jnp.int32(r.value), jnp.int32(0))  # noqa: E731
     reasons = (
@@ -326,11 +284,9 @@ def _batched(kernel, *args):
 
 
 @functools.partial(jax.jit, static_argnames=("spec",))
-def _check_points_jit(spec, q, y, J, th, o_sigma=None):
+def _check_points_jit(spec, q, y, J, th):
     TRACES["check_points"] += 1
-    if o_sigma is None:
-        return _batched(lambda q, y, J: check_point(spec, q, y, J, th), q, y, J)
-    return _batched(lambda q, y, J, r: check_point(spec, q, y, J, th, r), q, y, J, o_sigma)
+    return _batched(lambda q, y, J: check_point(spec, q, y, J, th), q, y, J)
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "L", "singular"))
@@ -363,8 +319,7 @@ def _spec_check(spec):
 
 
 def check_points(
-    spec: Spec, q, y, *, J=None, margin_px=5.0, margin_rad=0.05, min_singular=DEFAULT_MIN_SINGULAR, min_obstacle=3,
-    o_sigma=None,
+    spec: Spec, q, y, *, J=None, margin_px=5.0, margin_rad=0.05, min_singular=DEFAULT_MIN_SINGULAR, min_obstacle=3
 ) -> PointValidity:
     """Margins, validity and reasons for a batch of visual-motor points (jitted).
 
@@ -376,8 +331,7 @@ def check_points(
       margin_px:    pixel safety margin for FOV and occlusion
       margin_rad:   joint-limit safety margin
       min_singular: SINGULAR when the target Jacobian's sigma_min is below this, px/rad
-      min_obstacle: OCCLUSION (undecidable) with fewer known obstacle points (issue 4: 3)
-      o_sigma:      uncertainty of predicted obstacle points in y, px (``vmrrt.model_free.obstacle``) (B, nob)
+      min_obstacle: OCCLUSION (undecidable) with fewer delivered obstacle points (issue 4: 3)
 
     Returns:
       PointValidity, fields (B,).
@@ -391,9 +345,7 @@ def check_points(
     if J is not None:
         J = _array("J", J, (q.shape[0], spec.ny, spec.nq), rows=(spec.ny, spec.ns))
     th = thresholds(margin_px, margin_rad, min_singular, min_obstacle)
-    if o_sigma is not None:
-        o_sigma = _array("o_sigma", o_sigma, (q.shape[0], spec.nobstacle))
-    return _check_points_jit(spec, q, y, J, th, o_sigma)
+    return _check_points_jit(spec, q, y, J, th)
 
 
 def check_edges(
@@ -437,6 +389,6 @@ def check_edges(
     return _check_edges_jit(spec, q_a, y_a, J_a, q_b, y_b, J_b, th, int(L), singular)
 
 
-__all__ = ["UNDECIDED_PX", "UNBOUNDED", "PREDICTED_BAND_PX", "PREDICTED_GROWTH", "DEFAULT_MIN_SINGULAR", "PointValidity", "EdgeValidity", "Thresholds",
-           "joint_margin", "fov_margin", "obstacle_radius", "occlusion_margin", "singular_margin", "check_point", "edge_points",
+__all__ = ["UNDECIDED_PX", "UNBOUNDED", "DEFAULT_MIN_SINGULAR", "PointValidity", "EdgeValidity", "Thresholds",
+           "joint_margin", "fov_margin", "occlusion_margin", "singular_margin", "check_point", "edge_points",
            "check_edge", "check_points", "check_edges"]

@@ -26,7 +26,7 @@ from vmrrt.model_free.estimate import estimate_one
 from vmrrt.model_free.memory import knn
 from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.types import Spec
-from vmrrt.model_free import obstacle, validity
+from vmrrt.model_free import validity
 from vmrrt.model_free.validity import check_edge
 
 OK, REPLACED, DROPPED, NODATA, DEFERRED = 0, 1, 2, 3, 4  # status of a data point match (DEFERRED: no fit slot left)
@@ -78,12 +78,10 @@ def proposals(spec: Spec, batch, C, FE, M, FC, k, estimator, n_subsets, n_iter, 
     est_kw = dict(estimator=estimator, n_subsets=n_subsets, n_iter=n_iter)
 
     def delivered_view(y):
-        """Readings as a camera would deliver them: points outside the image missing; (N, ny).
-        Obstacle points are kept beyond the border (predictions the occlusion test takes as discs, issue 20)."""
+        """Readings as a camera would deliver them: points outside the image missing; (N, ny)."""
         w_img, h_img = spec.image_size
         pp = y.reshape(y.shape[0], spec.npts, 2)
         inside = (pp[..., 0] >= 0) & (pp[..., 0] <= w_img) & (pp[..., 1] >= 0) & (pp[..., 1] <= h_img)
-        inside = inside | (jnp.arange(spec.npts) >= spec.ntarget)  # issue 20
         return jnp.where(inside[..., None], pp, jnp.nan).reshape(y.shape)
 
     def predicted(d, q_from, y_from, J_from):
@@ -95,8 +93,7 @@ def proposals(spec: Spec, batch, C, FE, M, FC, k, estimator, n_subsets, n_iter, 
         """
         nodata = d["status"] == NODATA
         y = delivered_view(y_from + jnp.einsum("bij,bj->bi", J_from, d["q"] - q_from))
-        y_in, J_in = jax.vmap(lambda *a: obstacle.inherit(spec, *a))(d["y"], d["J"], y, J_from)  # issue 20
-        d = dict(d, y=jnp.where(nodata[:, None], y, y_in), J=jnp.where(nodata[:, None, None], J_from, J_in))
+        d = dict(d, y=jnp.where(nodata[:, None], y, d["y"]), J=jnp.where(nodata[:, None, None], J_from, d["J"]))
         d["pred_known"] = jnp.where(nodata, jnp.all(jnp.isfinite(y[:, :ns]), axis=1), d["pred_known"])
         return d
 
@@ -149,8 +146,6 @@ def proposals(spec: Spec, batch, C, FE, M, FC, k, estimator, n_subsets, n_iter, 
         use = row >= 0
         node_q = jnp.where(use[:, None], memory.q[rr], q)
         node_y = jnp.where(use[:, None], memory.y[rr], put(jnp.nan, delivered_view(est["y_pred"])))  # dropped: the fit
-        fit_y = put(jnp.nan, est["y_pred"]) + jnp.einsum("bij,bj->bi", put(0.0, est["J"]), node_q - put(0.0, q0))
-        node_y = jax.vmap(lambda a, b: obstacle.inherit(spec, a, 0.0, b, 0.0)[0])(node_y, fit_y)  # issue 20
         return dict(row=row, orig=jnp.where(matched, r0, -1), q=node_q, y=node_y, J=put(0.0, est["J"]),
                     status=status.astype(jnp.int32), pred_known=put(False, jnp.all(ok_pt[:, : spec.ntarget], axis=1)),
                     labelled=put(False, labelled))
