@@ -26,8 +26,9 @@ demo: system-deps $(STAMP)
 	$(VENV)/bin/vmrrt demo --out results/demo
 
 # two pytest-xdist workers: compiling (single-threaded in XLA) overlaps on the two cores; tests/conftest.py groups
+# the tests and puts the longest groups first (--no-loadscope-reorder keeps that order)
 test: system-deps $(STAMP)
-	$(PY) -m pytest -v --durations=30 -n 2 --dist loadgroup
+	$(PY) -m pytest -v --durations=30 -n 2 --dist loadgroup --no-loadscope-reorder
 
 bench: $(STAMP)
 	$(PY) benchmarks/run.py

@@ -79,8 +79,9 @@ def test_compilations_flat_across_rounds_and_plans(flagship):
     warm = _plan(problem, settings=SHORT.replace(max_rounds=40), seed=3)  # a solved plan traces every kernel
     assert warm.solved, warm.failure_reason
     traces = dict(TRACES)
-    _plan(problem, settings=SHORT.replace(max_rounds=40), seed=5)  # may compile its path-length bucket (smoother)
-    assert dict(TRACES) == traces  # the round kernel and the checks: once per scene and settings shape
+    _plan(problem, settings=SHORT.replace(max_rounds=40), seed=5)  # may compile its path-length bucket (finishing)
+    assert {k: v for k, v in TRACES.items() if k != "finish"} == {k: v for k, v in traces.items() if k != "finish"}
+    traces = dict(TRACES)  # the round kernel and the checks: once per scene and settings shape
     n_compiled = compile_count()
     _plan(problem, settings=SHORT.replace(max_rounds=40), seed=5)
     _plan(problem, settings=SHORT.replace(max_rounds=5, margin_px=12.0, step=0.1), seed=4)  # traced values change

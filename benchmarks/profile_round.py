@@ -1,0 +1,135 @@
+"""Where a planner round's time goes: a ``jax.profiler`` trace of jitted rounds at a mid-plan state, each
+kernel launch mapped back to the source function that emitted it (the compiled module's stack frames).
+
+  python benchmarks/profile_round.py [--rounds 10] [--tag cpu]
+
+Writes benchmarks/results/profile_round[_TAG].json: kernel launches per round, kernel time per round,
+and both per source function and per part of the round (robust fits, edge checks, nearest-node and kNN
+searches, the rest). Kernel times come from the trace (the profiler adds per-launch overhead, so they
+sum to more than the untraced round); compare shares, not absolute figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import subprocess
+import tempfile
+
+import jax
+import jax.numpy as jnp
+
+import vmrrt
+from vmrrt.app.simulate import plan_problem
+from vmrrt.app.worlds import observer_of, world_for
+from vmrrt.model_free.planner import PlannerSettings, loop
+from vmrrt.model_free.planner.proposals import param_vector
+from vmrrt.model_free.planner.rounds import explore_rows
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PARTS = {  # source function -> part of the round
+    "fits": ("cholesky_solve", "_masked_median", "_draw_subsets", "_wls", "_lmeds_start", "reweighted", "fit",
+             "_residuals", "estimate_one", "_valid_order", "datapoint"),
+    "edge checks": ("extent", "signed_distance", "smallest_singular_value", "_unit", "_pair_normals", "edge_points",
+                    "check_point", "check_edge", "singular_margin", "occlusion_margin", "fov_margin", "joint_margin"),
+    "nearest node and kNN": ("knn", "d2", "argmin_filled", "body", "nearest", "nearest_image", "group_min", "dist2"),
+}
+
+
+def frames(hlo: str) -> dict[str, str]:
+    """Instruction name -> innermost source function, from the module's stack-frame tables."""
+    def section(name):
+        return hlo.split("\n" + name + "\n")[1].split("\n\n")[0].splitlines()
+
+    funcs = {int(l.split()[0]): l.split('"')[1] for l in section("FunctionNames")}
+    locs = {int(l.split()[0]): int(dict(re.findall(r"(\w+)=(\d+)", l))["function_name_id"]) for l in section("FileLocations")}
+    stack = {int(l.split()[0]): int(dict(re.findall(r"(\w+)=(\d+)", l))["file_location_id"]) for l in section("StackFrames")}
+    out = {}
+    for m in re.finditer(r"^\s*(?:ROOT )?%(\S+) = .*?stack_frame_id=(\d+)", hlo, re.M):
+        fid = int(m.group(2))
+        if fid in stack:
+            out[m.group(1)] = funcs[locs[stack[fid]]].split(".")[-1]
+    return out
+
+
+def part_of(func: str) -> str:
+    return next((p for p, fs in PARTS.items() if func in fs), "the rest")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--warm", type=int, default=10, help="rounds run before (the mid-plan state)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tag", default="")
+    args = ap.parse_args(argv)
+    scene = vmrrt.load_scene(os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
+    st = PlannerSettings(max_rounds=10_000)
+    obs = observer_of(world_for(scene, 0.5, 0.2))
+    pr = plan_problem(scene, obs, args.seed, st)
+    s = loop.initial_state(scene.spec, pr["start_y"], pr["goal_s"], pr["memory"], start_q=pr["start_q"],
+                           goal_q=pr["goal_q"], settings=st, key=jax.random.key(args.seed))
+    cst, pvec = loop.compiled_settings(st), jnp.asarray(param_vector(st))
+
+    def host_round(s):
+        s = loop.jit_round(scene.spec, cst, s, pvec)
+        if int(s.req_n) > 0:
+            s = loop.jit_absorb(scene.spec, cst, s, obs(s.explore_key, explore_rows(scene.spec, cst, s)), pvec)
+        return s.replace(status=jnp.int32(0), path_n=jnp.int32(0))  # keep the plan going past a solution
+
+    for _ in range(args.warm):
+        s = host_round(s)
+    states = []
+    for _ in range(args.rounds):
+        states.append(jax.tree.map(jnp.copy, s))
+        s = host_round(s)
+    jax.block_until_ready(states)
+    where = frames(loop.jit_round.lower(scene.spec, cst, states[0], pvec).compile().as_text())
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d, create_perfetto_trace=True):
+            for x in states:
+                jax.block_until_ready(loop.jit_round(scene.spec, cst, x, pvec))
+        trace = json.load(gzip.open(glob.glob(f"{d}/**/*.json.gz", recursive=True)[0]))
+    launches, us = collections.Counter(), collections.Counter()
+    kinds = {n.split(".")[0] for n in where}  # kernel names; the trace's other events are the runtime's
+    for e in trace["traceEvents"]:
+        name = e.get("name", "")
+        if e.get("ph") != "X" or name.split(".")[0] not in kinds:
+            continue
+        if name.startswith(("while", "conditional", "call")):
+            continue  # containers: their kernels are counted on their own
+        func = where.get(name, "?")
+        launches[func] += 1
+        us[func] += e["dur"]
+    R = args.rounds
+    by_part = collections.defaultdict(lambda: [0, 0.0])
+    for f in launches:
+        by_part[part_of(f)][0] += launches[f]
+        by_part[part_of(f)][1] += us[f]
+    total_us = sum(us.values())
+    out = dict(
+        device=f"{jax.devices()[0].device_kind} ({jax.default_backend()}), {os.cpu_count()} CPU cores", jax=jax.__version__,
+        commit=subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip(),
+        load_average=os.getloadavg(), rounds=R, launches_per_round=sum(launches.values()) / R,
+        kernel_ms_per_round=total_us / R / 1e3,
+        parts={p: dict(launches_per_round=n / R, kernel_ms_per_round=t / R / 1e3, share=t / total_us)
+               for p, (n, t) in sorted(by_part.items(), key=lambda kv: -kv[1][1])},
+        functions={f: dict(launches_per_round=launches[f] / R, kernel_ms_per_round=us[f] / R / 1e3)
+                   for f, _ in us.most_common(25)})
+    print(f"{out['launches_per_round']:.0f} kernel launches a round, {out['kernel_ms_per_round']:.1f} ms of kernel time "
+          f"(traced; load {os.getloadavg()[0]:.1f})")
+    for p, v in out["parts"].items():
+        print(f"  {p:24s} {v['share']:6.1%}  {v['launches_per_round']:7.0f} launches  {v['kernel_ms_per_round']:6.2f} ms")
+    path = os.path.join(ROOT, "benchmarks", "results", f"profile_round{('_' + args.tag) if args.tag else ''}.json")
+    with open(path, "w") as fh:
+        json.dump(out, fh, indent=1)
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
