@@ -18,7 +18,7 @@ import gzip
 import json
 import os
 import re
-import subprocess
+import sys
 import tempfile
 
 import jax
@@ -31,7 +31,10 @@ from vmrrt.model_free.planner import PlannerSettings, loop
 from vmrrt.model_free.planner.proposals import param_vector
 from vmrrt.model_free.planner.rounds import explore_rows
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import results_io  # noqa: E402
+
+ROOT = results_io.ROOT
 PARTS = {  # source function -> part of the round
     "fits": ("cholesky_solve", "_masked_median", "_draw_subsets", "_wls", "_lmeds_start", "reweighted", "fit",
              "_residuals", "estimate_one", "_valid_order", "datapoint"),
@@ -68,6 +71,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="")
     args = ap.parse_args(argv)
+    begun = results_io.start()
     scene = vmrrt.load_scene(os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
     st = PlannerSettings(max_rounds=10_000)
     obs = observer_of(world_for(scene, 0.5, 0.2))
@@ -112,23 +116,19 @@ def main(argv=None):
         by_part[part_of(f)][0] += launches[f]
         by_part[part_of(f)][1] += us[f]
     total_us = sum(us.values())
-    out = dict(
-        device=f"{jax.devices()[0].device_kind} ({jax.default_backend()}), {os.cpu_count()} CPU cores", jax=jax.__version__,
-        commit=subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip(),
-        load_average=os.getloadavg(), rounds=R, launches_per_round=sum(launches.values()) / R,
-        kernel_ms_per_round=total_us / R / 1e3,
-        parts={p: dict(launches_per_round=n / R, kernel_ms_per_round=t / R / 1e3, share=t / total_us)
-               for p, (n, t) in sorted(by_part.items(), key=lambda kv: -kv[1][1])},
-        functions={f: dict(launches_per_round=launches[f] / R, kernel_ms_per_round=us[f] / R / 1e3)
-                   for f, _ in us.most_common(25)})
-    print(f"{out['launches_per_round']:.0f} kernel launches a round, {out['kernel_ms_per_round']:.1f} ms of kernel time "
-          f"(traced; load {os.getloadavg()[0]:.1f})")
-    for p, v in out["parts"].items():
-        print(f"  {p:24s} {v['share']:6.1%}  {v['launches_per_round']:7.0f} launches  {v['kernel_ms_per_round']:6.2f} ms")
-    path = os.path.join(ROOT, "benchmarks", "results", f"profile_round{('_' + args.tag) if args.tag else ''}.json")
-    with open(path, "w") as fh:
-        json.dump(out, fh, indent=1)
-    print("wrote", path)
+    rows = [dict(part=p, launches_per_round=n / R, kernel_ms_per_round=t / R / 1e3, share=t / total_us)
+            for p, (n, t) in sorted(by_part.items(), key=lambda kv: -kv[1][1])]
+    rows += [dict(function=f, part=part_of(f), launches_per_round=launches[f] / R, kernel_ms_per_round=us[f] / R / 1e3)
+             for f, _ in us.most_common(25)]
+    settings = dict(rounds=R, warm=args.warm, seed=args.seed, outliers=0.2, noise_px=0.5,
+                    launches_per_round=sum(launches.values()) / R, kernel_ms_per_round=total_us / R / 1e3)
+    print(f"{settings['launches_per_round']:.0f} kernel launches a round, {settings['kernel_ms_per_round']:.1f} ms of "
+          f"kernel time (traced; load {os.getloadavg()[0]:.1f})")
+    for r in rows:
+        if "function" not in r:
+            print(f"  {r['part']:24s} {r['share']:6.1%}  {r['launches_per_round']:7.0f} launches  {r['kernel_ms_per_round']:6.2f} ms")
+    path = os.path.join(results_io.RESULTS, f"profile_round{('_' + args.tag) if args.tag else ''}.json")
+    print("wrote", results_io.write(path, results_io.result("profile_round", settings, rows, begun)))
 
 
 if __name__ == "__main__":
