@@ -119,11 +119,11 @@ def initial_states(spec: Spec, problems, settings: PlannerSettings, chunk: int =
     pad = -n % chunk
     padded = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a  # noqa: E731
     kd = np.stack(k_init + [k_init[-1]] * pad)
+    fit = (2 * st.k, st.estimator, st.n_subsets, st.n_iter, float(st.fit_radius))
+    args = [padded(a) for a in (mq, my, mv, count, ends_q, ends_y0)] + [kd]  # padded once, sliced per call
     J_ends, y_pred = [], []
     for c in range(0, n + pad, chunk):
-        s = slice(c, c + chunk)
-        est = _root_fits(spec, (2 * st.k, st.estimator, st.n_subsets, st.n_iter, float(st.fit_radius)), padded(mq)[s], padded(my)[s], padded(mv)[s], padded(count)[s], padded(ends_q)[s],
-                         padded(ends_y0)[s], kd[s])
+        est = _root_fits(spec, fit, *(a[c:c + chunk] for a in args))
         J_ends.append(np.asarray(est[0])), y_pred.append(np.asarray(est[1]))
     J_ends, y_pred = np.concatenate(J_ends)[:n], np.concatenate(y_pred)[:n]
     # obstacle readings at the goal: the consensus of the readings taken there (teaching), else the fit
