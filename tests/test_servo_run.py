@@ -95,11 +95,10 @@ def test_planned_execution_succeeds_on_flagship(flagship_plans):
     assert outcomes.count("SUCCESS") >= 28, outcomes
 
 
-@pytest.mark.xfail(strict=True, reason="issue 21 open: on the device planner 26/30 succeed at 2 px (2 INACCURATE, "
-                   "1 TIMEOUT, 1 OCCLUSION; 30/30 solved), the issue asks >= 27 and no OCCLUSION")
 def test_planned_execution_holds_under_a_noisy_camera():
-    """Flagship, 20 % outliers, 2 px noise, seeds 0-29: plan with seed s (margin from the measured noise), execute it
-    with rollout seed s, all 30 in one batched call: >= 27 succeed and none lets the box hide the target."""
+    """Flagship, 20 % outliers, 2 px noise, seeds 0-29: plan with seed s (margin from the measured noise, goal image
+    re-read as often as that noise asks), execute it with rollout seed s, all 30 in one batched call: >= 27 succeed
+    and none lets the box hide the target (30 of 30 on this CPU)."""
     noise = 2.0
     plans = [vmrrt.plan(FLAGSHIP, seed=s, noise_px=noise, outlier_ratio=OUTLIERS) for s in range(30)]
     solved = [p for p in plans if p.solved]

@@ -11,9 +11,9 @@ Why ``7 σ̂`` by default (``base_px`` 0): the servo reaches an intermediate way
 ``max(6 px, 2 σ̂)`` and the plan's readings carry their own noise (about ``4 σ`` on a hull
 distance); ``7 σ ≥ 6 + 4 σ`` for ``σ ≥ 2`` px, and below about 1.4 px the 10 px floor (today's
 margin) rules. Measured on the flagship at 2 px and 20 % outliers, seeds 0–29, one rollout each:
-``7 σ̂`` (13–16 px) 29 of 30 succeed, one OCCLUSION (seed 8: its joint path is occluded in ground
-truth between waypoints; planned with 18 px it is clean); ``6 px + 6 σ̂`` (17–19 px) 26 of 30, every
-joint path clean but two servo OCCLUSIONs, one TIMEOUT and one INACCURATE (2.3–2.9 px from the goal).
+``7 σ̂`` (13–16 px) 30 of 30 succeed, every joint path clean in ground truth (with the goal image
+taught to 0.3 px, ``teach_refined``, and the servo's joint pull at 200 px/rad; before those, the
+misses were a goal image 2–4 px off and the servo leaving the planned corridor, not the margin).
 
 Model-free: only joint readings and the image readings delivered at them.
 

@@ -36,7 +36,10 @@ reaches each image waypoint within ``waypoint_tol_px`` may drift by 0.1–0.2 ra
 corridor and let the obstacle hide a point. With ``β`` far below the squared strong singular
 values of ``Ĵ`` the term decides only the weak direction: it is the least-squares step of the
 image error plus a soft pull towards the planned joints. Without joint waypoints (the direct
-baseline: NaN ``q_k``) ``β = 0``: the plain law.
+baseline: NaN ``q_k``) ``β = 0``: the plain law. ``joint_weight`` is 200 px/rad (β = 4e4, below the
+squared strong singular values, ~1e6): measured on the flagship with 30 plans × 4 rollouts per cell,
+50 px/rad let one plan at 2 px noise and 20 % outliers end by OCCLUSION in 4 of its 4 rollouts, and
+at 3 px and 30 % 5 of 120 rollouts; 200 px/rad none of either, and no change at 0.5 px.
 
 A rollout is written for one robot (``rollout``) and batched with ``jax.vmap``; plans of
 different lengths are padded to a common ``Kmax`` (``pad_plan``). The jitted entry point is
@@ -144,7 +147,7 @@ class ServoSettings:
     alpha: float = 0.2
     max_innovation: float = 25.0
     joint_margin: float = 1e-3
-    joint_weight: float = 50.0
+    joint_weight: float = 200.0
 
     def __post_init__(self):
         if not 0.0 < self.gain <= 1.0:

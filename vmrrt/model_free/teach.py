@@ -4,6 +4,10 @@ taken several times; what is taught is robust to outlier readings. Two rules, fo
 * ``teach_median`` (the servo's goal image): the per-coordinate median of ``repeats`` readings.
 * ``teach_consensus`` (the planner's keyframes and memory): per point, the median of the largest
   group of mutually agreeing readings, with readings re-taken where no majority agrees.
+* ``teach_refined`` (the planner's keyframes on a noisy camera): more readings, as many as the
+  measured noise asks for (``readings_for``), averaged per point around the consensus with the
+  readings beyond a few noise scales trimmed away. Five readings of a 2 px camera teach a goal
+  image whose worst point is 2-4 px from the true one; the servo then reaches a wrong view.
 """
 
 from __future__ import annotations
@@ -104,4 +108,58 @@ def consensus(y: np.ndarray, n: int, agree_px: float) -> tuple[np.ndarray, bool]
     return out.reshape(ny), ok
 
 
-__all__ = ["consensus", "median_observer", "teach_consensus", "teach_median"]
+def readings_for(noise_px: float, precision_px: float, max_readings: int) -> int:
+    """Readings whose mean has standard error ``precision_px`` at noise ``noise_px`` (per coordinate):
+    ``ceil((σ̂ / precision)²)``, at most ``max_readings``; 0 where the noise is not measured (NaN)."""
+    if not precision_px > 0 or max_readings < 1:
+        raise ValueError(f"readings_for needs precision_px > 0 and max_readings >= 1, got {precision_px}, {max_readings}")
+    if not np.isfinite(noise_px):
+        return 0
+    return int(min(max_readings, np.ceil((max(float(noise_px), 0.0) / precision_px) ** 2)))
+
+
+def teach_refined(key: jax.Array, observer: Observer, q, taught, noise_px: float, readings: int, pad_to: int,
+                  cut_sigmas: float = 4.0, floor_px: float = 3.0, passes: int = 3) -> tuple[np.ndarray, int]:
+    """Refines taught readings with ``readings`` more readings per configuration: per point, the mean of the
+    new readings within ``max(floor_px, cut_sigmas σ̂)`` of the current estimate, ``passes`` times from the
+    taught reading (a trimmed mean: outliers lie beyond, a clean 2-D reading lies within 4 σ with
+    probability 1 − 3e-4).
+
+    A point keeps its taught reading where fewer than half its new readings fall within the radius (or it
+    was not taught: NaN).
+
+    Args:
+      key:       PRNG key (the observer's)
+      observer:  ``(key, q (B, nq)) -> y (B, ny)``, called with ``pad_to`` rows at a time
+      q:         configurations, rad                                  (m, nq)
+      taught:    their taught readings, px                            (m, ny)
+      noise_px:  the measured noise σ̂, px
+      readings:  new readings per configuration
+
+    Returns:
+      (refined readings (m, ny), readings taken m · readings)
+    """
+    q, taught = np.asarray(q, np.float32), np.asarray(taught, np.float64)
+    m, ny = taught.shape
+    if q.shape[0] != m or readings < 1 or pad_to < 1:
+        raise ValueError(f"teach_refined needs q (m, nq) and taught (m, ny) with readings, pad_to >= 1, got {q.shape}, "
+                         f"{taught.shape}, {readings}, {pad_to}")
+    reps = np.repeat(q, readings, axis=0)
+    calls = -(-len(reps) // pad_to)
+    padded = np.concatenate([reps, np.repeat(reps[-1:], calls * pad_to - len(reps), 0)])
+    y = np.concatenate([np.asarray(observer(jax.random.fold_in(key, c), jnp.asarray(padded[c * pad_to:(c + 1) * pad_to])))
+                        for c in range(calls)])[: len(reps)].astype(np.float64)
+    Y = y.reshape(m, readings, ny // 2, 2)
+    centre = taught.reshape(m, 1, ny // 2, 2)
+    radius = max(floor_px, cut_sigmas * float(noise_px))
+    out = centre
+    for _ in range(passes):
+        with np.errstate(invalid="ignore"):
+            keep = np.linalg.norm(Y - out, axis=-1) <= radius  # (m, r, npts), False for NaN
+        n = keep.sum(axis=1)[:, None, :, None]
+        mean = np.where(keep[..., None], Y, 0.0).sum(axis=1, keepdims=True) / np.maximum(n, 1)
+        out = np.where(n * 2 > readings, mean, centre)
+    return out.reshape(m, ny).astype(np.float32), int(len(reps))
+
+
+__all__ = ["consensus", "median_observer", "readings_for", "teach_consensus", "teach_median", "teach_refined"]

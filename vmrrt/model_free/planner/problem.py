@@ -2,7 +2,11 @@
 
 Teaching by showing: the robot is put at a keyframe and the camera's readings there are
 taken ``teach_readings`` times; the taught reading is their consensus (``teach_consensus``: robust to
-outlier readings; a point is missing when most readings miss it). The memory is pre-filled
+outlier readings; a point is missing when most readings miss it). Where the noise measured on those
+readings (``vmrrt.model_free.margin.repeat_noise``) asks for more readings to teach a precise image
+(``settings.teach_precision_px``), start and goal are read again and refined (``teach_refined``; the
+extra readings are counted, not kept in the memory: hundreds of samples at one configuration would
+fill every neighbourhood there). The memory is pre-filled
 by exploratory orthogonal motions (``vmrrt.model_free.explore``) around centres spread about the
 start-goal segment in joint space. Every reading is counted as a measurement.
 
@@ -17,9 +21,10 @@ import jax
 import numpy as np
 
 from vmrrt.model_free.explore import motions
+from vmrrt.model_free.margin import repeat_noise
 from vmrrt.model_free.memory import Memory
 from vmrrt.model_free.planner.settings import PlannerSettings
-from vmrrt.model_free.teach import teach_consensus
+from vmrrt.model_free.teach import readings_for, teach_consensus, teach_refined
 from vmrrt.types import Observer, Spec
 
 
@@ -117,6 +122,11 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
         if missing.any():
             pts = sorted(set(np.nonzero(missing)[0] // 2))
             raise ValueError(f"{name} is invalid (MISSING): target points {pts} are not seen there")
+    sigma = repeat_noise(tq, ty)
+    more = readings_for(sigma, st.teach_precision_px, st.teach_max_readings)
+    extra = 0
+    if more > st.teach_readings:
+        med, extra = teach_refined(jax.random.fold_in(k_teach, 1), observer, ends, med, sigma, more, batch)
     centres = prefill_centres(k_centres, start_q, goal_q, st.prefill_centres, st.prefill_spread, spec.limits)
     E = st.explore_per_round
     pad = -len(centres) % E
@@ -133,7 +143,7 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
         raise ValueError(f"prefill makes {n} samples, more than settings.memory_capacity={st.memory_capacity}")
     memory = Memory.from_samples(np.concatenate([tq, eq]), np.concatenate([ty, ey]), capacity=st.memory_capacity)
     return Problem(observer=observer, spec=spec, start_q=ends[0], goal_q=ends[1], start_y=med[0],
-                   goal_s=med[1, : spec.ns], memory=memory, measurements=n, exploratory_motions=len(ey))
+                   goal_s=med[1, : spec.ns], memory=memory, measurements=n + extra, exploratory_motions=len(ey))
 
 
 __all__ = ["Problem", "measure_motions", "prefill_centres", "define"]

@@ -79,6 +79,10 @@ class PlannerSettings:
       prefill_spread:   standard deviation of prefill centres about the start-goal segment, rad
       teach_readings:   readings whose median teaches start and goal
       teach_agree_px:   readings of a point within this distance agree (robust teaching), px
+      teach_precision_px: where the noise measured on the teaching readings asks for more than
+                        ``teach_readings`` readings to reach this standard error per coordinate (px),
+                        start and goal are read that many times more and refined (``teach_refined``)
+      teach_max_readings: at most this many refining readings per keyframe
       memory_capacity:  rows of the planner's memory (static)
       tree_capacity:    nodes per tree (static)
 
@@ -142,6 +146,8 @@ class PlannerSettings:
     prefill_spread: float = 0.3
     teach_readings: int = 5
     teach_agree_px: float = 3.0
+    teach_precision_px: float = 0.3
+    teach_max_readings: int = 256
     memory_capacity: int = 8192
     tree_capacity: int = 2048
 
@@ -163,11 +169,11 @@ class PlannerSettings:
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"unknown estimator {self.estimator!r}; expected one of {ESTIMATORS}")
         for name in ("batch", "fit_slots", "connect_slots", "connect_fit_slots", "connect_steps", "n_subsets", "explore_per_round", "prefill_centres",
-                     "teach_readings", "memory_capacity", "tree_capacity", "max_rounds", "smooth_steps"):
+                     "teach_readings", "teach_max_readings", "memory_capacity", "tree_capacity", "max_rounds", "smooth_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"settings.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("step", "sample_radius", "match_radius", "fit_radius", "replace_radius", "explore_delta",
-                     "outlier_threshold", "max_cond", "shortcut_max", "smooth_lr", "smooth_buffer"):
+                     "outlier_threshold", "max_cond", "teach_precision_px", "shortcut_max", "smooth_lr", "smooth_buffer"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"settings.{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 <= self.goal_bias <= 1.0:
