@@ -97,6 +97,9 @@ def test_bad_input_is_named(world):
         world.observe(jax.random.key(0), np.full((2, 4), np.nan))
     with pytest.raises(ValueError, match="outlier_ratio"):
         World(world.scene, outlier_ratio=1.5)
+    with pytest.raises(TypeError, match="Scene or the path"):
+        World(42)
+    assert World(FLAGSHIP).camera is world.camera  # a path is loaded: the same scene, the same camera
 
 
 def test_jit_and_batch_sizes_compile_once(world, flagship):

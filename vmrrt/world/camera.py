@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from vmrrt.world.kinematics import Chain, Rays, quat_mat, ray_geoms
-from vmrrt.world.scene import Scene
+from vmrrt.world.scene import Scene, load_scene
 from vmrrt.types import Observation, Observer
 
 
@@ -274,12 +274,16 @@ class World:
     """The simulated robot and camera of one scene.
 
     Args:
-      scene:         a loaded ``Scene``
+      scene:         a loaded ``Scene``, or the path of a scene file (loaded with ``load_scene``)
       noise_px:      standard deviation of the Gaussian pixel noise
       outlier_ratio: fraction of measurements (rows of ``y``) that are corrupted
     """
 
-    def __init__(self, scene: Scene, noise_px: float = 0.0, outlier_ratio: float = 0.0):
+    def __init__(self, scene: Scene | str | os.PathLike, noise_px: float = 0.0, outlier_ratio: float = 0.0):
+        if isinstance(scene, (str, os.PathLike)):
+            scene = load_scene(os.fspath(scene))
+        if not hasattr(scene, "spec"):
+            raise TypeError(f"World needs a Scene or the path of a scene file, got {type(scene).__name__}")
         if not np.isfinite(noise_px) or noise_px < 0:
             raise ValueError(f"noise_px must be a finite number >= 0, got {noise_px}")
         if not 0.0 <= outlier_ratio <= 1.0:
