@@ -93,9 +93,14 @@ def plan_batch(scene, *, seeds, outlier_ratio: float = 0.0, noise_px: float = 0.
                margin_px: float | None = None, settings: PlannerSettings | None = None) -> list[Plan]:
     """``plan`` for many seeds in one batch (``vmrrt.plan_batch_with``): one ``Plan`` per seed, in order.
 
-    Each seed's plan is the one ``plan`` gives up to the batch's timing fields (``plan_time_s``:
-    the batch's wall time over its plans; ``batch_time_s``: the whole). The batch shares one margin: the
-    one the median of its problems' measured noise asks for (the problems share one camera).
+    Each seed is taught, explored and planned as ``plan`` does it, with two differences. The batch shares one
+    margin: the one the median of its problems' measured noise asks for (the problems share one camera). And
+    its slots' rounds run vectorised (``batch.run_batch``), so floating-point sums may round differently
+    than in a single plan or a batch of another slot count; the planner, sensitive to its samples, then grows
+    other trees and finds another valid path (16 flagship seeds at 20 % outliers: the same 16 solved with 8
+    slots and with 2, with other round counts). The same batch (problems, settings, slots, device) repeats
+    itself bit for bit. Timing fields: ``plan_time_s`` the batch's wall time over its plans, ``batch_time_s``
+    the whole.
     """
     sc = resolve_scene(scene)
     st = _settings(settings, estimator, None)
