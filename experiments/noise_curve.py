@@ -30,6 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import vmrrt  # noqa: E402
+from vmrrt.app.provenance import git_commit  # noqa: E402
 from vmrrt.app.run import DEFAULT_HORIZON, execute_plans, run  # noqa: E402
 from vmrrt.world.grade import Outcome  # noqa: E402
 
@@ -116,7 +117,7 @@ def main() -> None:
         return
     t0, rows = time.time(), []
     device = dict(platform=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
-                  jax=jax.__version__, devices=[str(d) for d in jax.devices()])
+                  jax=jax.__version__, devices=[str(d) for d in jax.devices()], commit=git_commit())
     for ratio in a.outliers:
         for noise in a.noise:
             t = time.time()
