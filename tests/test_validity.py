@@ -317,11 +317,7 @@ def _polygon_hidden_by_obstacle(scene, q, n=GRID):
     assert boxes and all(m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in boxes), "obstacle must be boxes"
     out = np.zeros(len(q), bool)
     for i, qi in enumerate(np.asarray(q, np.float64)):
-        d.qpos[:] = scene.qpos_default
-        d.qpos[: len(qi)] = qi
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_camlight(m, d)
-        cam = d.cam_xpos[scene.camera_id].copy()
+        cam = _posed(scene, d, qi)
         pts = _polygon_grid(d.site_xpos[scene.site_ids[: scene.spec.ntarget]], n)
         for g in boxes:
             R, size = d.geom_xmat[g].reshape(3, 3), m.geom_size[g]
@@ -331,6 +327,17 @@ def _polygon_hidden_by_obstacle(scene, q, n=GRID):
             t_in, t_out = np.nanmax(np.minimum(t1, t2), 1), np.nanmin(np.maximum(t1, t2), 1)
             out[i] |= bool(np.any((t_out >= np.maximum(t_in, 0.0)) & (t_in < 1.0 - OCCLUSION_EPS)))
     return out
+
+
+def _posed(scene, d, qi):
+    """C MuJoCo's data ``d`` posed at joint angles ``qi`` (kinematics and camera poses); the camera's position (3,)."""
+    import mujoco
+
+    d.qpos[:] = scene.qpos_default
+    d.qpos[: len(qi)] = qi
+    mujoco.mj_kinematics(scene.model, d)
+    mujoco.mj_camlight(scene.model, d)
+    return d.cam_xpos[scene.camera_id].copy()
 
 
 def _target_hidden_by_obstacle(scene, q):
@@ -343,11 +350,7 @@ def _target_hidden_by_obstacle(scene, q):
     groups, gid = np.array(RAY_GROUPS, np.uint8), np.zeros(1, np.int32)
     out = np.zeros((len(q), scene.spec.ntarget), bool)
     for i, qi in enumerate(np.asarray(q, np.float64)):
-        d.qpos[:] = scene.qpos_default
-        d.qpos[: len(qi)] = qi
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_camlight(m, d)
-        cam = d.cam_xpos[scene.camera_id].copy()
+        cam = _posed(scene, d, qi)
         for k, site in enumerate(scene.site_ids[: scene.spec.ntarget]):
             dist = mujoco.mj_ray(m, d, cam, d.site_xpos[site] - cam, groups, 1, -1, gid)
             out[i, k] = 0 <= dist < 1 - OCCLUSION_EPS and m.geom_bodyid[gid[0]] == scene.obstacle_body
