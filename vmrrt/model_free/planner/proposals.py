@@ -54,6 +54,24 @@ def statics(st: PlannerSettings) -> tuple:
             st.k, st.estimator, st.n_subsets, st.n_iter, st.grow_L)
 
 
+def vouched(spec: Spec, y: jax.Array, point_ok: jax.Array) -> jax.Array:
+    """A node's readings without the obstacle points its neighbourhood's fit cannot vouch for; (N, ny).
+
+    The outlier label tests only points the fit has (``point_ok``: at least nq + 1 neighbours read
+    the point). An obstacle corner that the neighbours did not see (it leaves the image nearby) is
+    therefore never tested: a corrupted reading of it would pass as data and could clear occlusion
+    where the box is. Such points become undelivered (NaN), so occlusion there is decided without
+    them or, with fewer than three obstacle points left, stays undecidable. Target points are left
+    as read (not examined here).
+
+    Args:
+      y:        readings of the nodes, NaN pair = not delivered      (N, ny)
+      point_ok: the fit holds the point                            (N, npts)
+    """
+    obstacle = jnp.arange(spec.npts) >= spec.ntarget
+    return jnp.where(jnp.repeat(obstacle & ~point_ok, 2, axis=-1), jnp.nan, y)
+
+
 def thresholds(p: dict) -> validity.Thresholds:
     """The validity thresholds among the round's traced parameters ``p`` (name -> value)."""
     return validity.Thresholds(p["margin_px"], p["margin_rad"], p["min_singular"], jnp.int32(3))
@@ -146,6 +164,7 @@ def proposals(spec: Spec, batch, C, FE, M, FC, k, estimator, n_subsets, n_iter, 
         use = row >= 0
         node_q = jnp.where(use[:, None], memory.q[rr], q)
         node_y = jnp.where(use[:, None], memory.y[rr], put(jnp.nan, delivered_view(est["y_pred"])))  # dropped: the fit
+        node_y = vouched(spec, node_y, put(True, ok_pt))
         return dict(row=row, orig=jnp.where(matched, r0, -1), q=node_q, y=node_y, J=put(0.0, est["J"]),
                     status=status.astype(jnp.int32), pred_known=put(False, jnp.all(ok_pt[:, : spec.ntarget], axis=1)),
                     labelled=put(False, labelled))
