@@ -431,3 +431,43 @@ def test_device_consistent_jacobians_match_the_numpy_reference():
     got_J, got = jax.device_get(consistent_jacobians(pad(q), pad(y), pad(J), np.int32(K), 8))
     assert want.tolist()[:K] == got.tolist()[:K] and not got[K:].any() and want[[2, 5]].all()
     np.testing.assert_allclose(got_J[:K], want_J, rtol=1e-6)
+
+
+def test_an_obstacle_reading_no_neighbourhood_fit_holds_leaves_the_node():
+    """The outlier label tests only points the fit holds (>= nq + 1 neighbours read them). A corner the
+    neighbours did not see passes the label however wrong it is; ``vouched`` removes it from the node's
+    data, and leaves every point the fit holds (a corrupted one of those is labelled an outlier)."""
+    from vmrrt.model_free.estimate import estimate_one
+    from vmrrt.model_free.planner.proposals import vouched
+
+    spec = Spec(q_low=(-1.0,) * 4, q_high=(1.0,) * 4, image_size=(640, 480), ntarget=4, nobstacle=4)
+    rng = np.random.default_rng(5)
+    J = rng.normal(0.0, 300.0, (16, 4)).astype(np.float32)
+    base = rng.uniform(100, 500, 16).astype(np.float32)
+    model = lambda q: base + q @ J.T  # noqa: E731  a linear camera, no noise
+    qn = rng.normal(0.0, 0.03, (24, 4)).astype(np.float32)
+    yn = model(qn)
+    yn[2:, 8:10] = np.nan  # obstacle point 4 (the first corner) read by 2 neighbours only: the fit cannot hold it
+    memory = Memory.from_samples(qn, yn)
+    q0 = np.zeros(4, np.float32)
+    st = PlannerSettings()
+
+    def label(y0):
+        return jax.tree.map(np.asarray, estimate_one(jax.random.key(0), memory, q0, y0, jnp.arange(24), jnp.ones(24, bool),
+                                                     st.outlier_threshold, st.max_cond, estimator="tukey",
+                                                     n_subsets=st.n_subsets, n_iter=st.n_iter))
+
+    bad4 = model(q0).copy()
+    bad4[8:10] += 300.0  # the unseen corner corrupted by 424 px
+    e = label(bad4)
+    assert e["point_ok"].tolist() == [True] * 4 + [False] + [True] * 3
+    assert bool(e["labelled"]) and not bool(e["outlier"])  # the corruption passes the label unseen
+    kept = np.asarray(vouched(spec, jnp.asarray(bad4)[None], jnp.asarray(e["point_ok"])[None]))[0]
+    assert np.all(np.isnan(kept[8:10]))
+    np.testing.assert_array_equal(np.delete(kept, [8, 9]), np.delete(bad4, [8, 9]))
+    bad5 = model(q0).copy()
+    bad5[10:12] += 300.0  # a corner the fit holds: the label catches it
+    assert bool(label(bad5)["outlier"])
+    # a target point the fit cannot hold stays (vouched removes obstacle points only)
+    not_ok = np.array([False] + [True] * 7)
+    np.testing.assert_array_equal(np.asarray(vouched(spec, jnp.asarray(bad5)[None], jnp.asarray(not_ok)[None]))[0], bad5)
