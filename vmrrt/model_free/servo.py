@@ -36,10 +36,13 @@ reaches each image waypoint within ``waypoint_tol_px`` may drift by 0.1–0.2 ra
 corridor and let the obstacle hide a point. With ``β`` far below the squared strong singular
 values of ``Ĵ`` the term decides only the weak direction: it is the least-squares step of the
 image error plus a soft pull towards the planned joints. Without joint waypoints (the direct
-baseline: NaN ``q_k``) ``β = 0``: the plain law. ``joint_weight`` is 200 px/rad (β = 4e4, below the
+baseline: NaN ``q_k``) ``β = 0``: the plain law. ``joint_weight`` is 400 px/rad (β = 1.6e5, below the
 squared strong singular values, ~1e6): measured on the flagship with 30 plans × 4 rollouts per cell,
 50 px/rad let one plan at 2 px noise and 20 % outliers end by OCCLUSION in 4 of its 4 rollouts, and
-at 3 px and 30 % 5 of 120 rollouts; 200 px/rad none of either, and no change at 0.5 px.
+at 3 px and 30 % 5 of 120 rollouts; 200 px/rad none of either, and no change at 0.5 px. With 30 plans
+× 8 rollouts at 3 px and 30 % outliers, 200 px/rad still let one plan's servo drift into the box
+(5 of its 8 rollouts OCCLUSION, its joint path 19 px clear in ground truth); 400 px/rad none, and
+0, 1, 2 px at 30 % and 0.5 px at 20 % stayed at 240/240, 2 px at 20 % at 120/120 (4 rollouts).
 
 A rollout is written for one robot (``rollout``) and batched with ``jax.vmap``; plans of
 different lengths are padded to a common ``Kmax`` (``pad_plan``). The jitted entry point is
@@ -147,7 +150,7 @@ class ServoSettings:
     alpha: float = 0.2
     max_innovation: float = 25.0
     joint_margin: float = 1e-3
-    joint_weight: float = 200.0
+    joint_weight: float = 400.0
 
     def __post_init__(self):
         if not 0.0 < self.gain <= 1.0:
