@@ -18,7 +18,13 @@ def vmrrt_version() -> str:
 
 @functools.cache
 def git_commit() -> str:
-    """The commit of the source tree vmrrt runs from (``+dirty`` with uncommitted changes), or "unknown"."""
+    """The commit of the source tree vmrrt runs from (``+dirty`` with uncommitted changes), or "unknown".
+
+    ``VMRRT_COMMIT`` overrides it, for copies of a checkout that carry no ``.git`` (a remote machine's
+    working tree); the override is taken as given.
+    """
+    if os.environ.get("VMRRT_COMMIT"):
+        return os.environ["VMRRT_COMMIT"]
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     try:
         head = subprocess.run(["git", "-C", root, "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True,
