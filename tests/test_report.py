@@ -59,6 +59,11 @@ def test_wilson_against_tables():
     assert wilson(3, 5) == pytest.approx((0.2307, 0.8824), abs=1e-4)
     assert wilson(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
     assert all(math.isnan(v) for v in wilson(0, 0))
+    # every trial a success: the interval ends exactly at 1 and holds the rate (30 of 30 once gave 0.9999999999999999)
+    for n in (1, 7, 30, 150, 540):
+        lo, hi = wilson(n, n)
+        assert hi == 1.0 and lo < 1.0
+        assert wilson(0, n)[0] == 0.0
 
 
 def test_report_statistics_equal_the_hand_computed_example(hand_db, tmp_path):

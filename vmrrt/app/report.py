@@ -43,7 +43,10 @@ def wilson(successes: float, n: int, z: float = Z95) -> tuple[float, float]:
     d = 1 + z * z / n
     c = (p + z * z / (2 * n)) / d
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
+    # exact at the ends (p = 1 gives c + h = 1 up to rounding, which put 1 outside its own interval)
+    lo = 0.0 if successes <= 0 else max(0.0, c - h)
+    hi = 1.0 if successes >= n else min(1.0, c + h)
+    return lo, hi
 
 
 def _quartiles(x) -> tuple[float, float, float]:
@@ -154,7 +157,7 @@ def figures(params: list[str], stats: list[dict], out: str) -> list[str]:
             k = [sum(r["solved"] for r in rows[x]) for x in xs]
             ci = [wilson(ki, ni) for ki, ni in zip(k, n)]
             y = [ki / ni for ki, ni in zip(k, n)]
-            a.errorbar(xs, y, yerr=[[yi - c[0] for yi, c in zip(y, ci)], [c[1] - yi for yi, c in zip(y, ci)]],
+            a.errorbar(xs, y, yerr=[[max(yi - c[0], 0.0) for yi, c in zip(y, ci)], [max(c[1] - yi, 0.0) for yi, c in zip(y, ci)]],
                        marker="o", capsize=3, label=planner)
             tm = [np.nanmedian([r["time_median"] for r in rows[x]]) if any(math.isfinite(r["time_median"])
                   for r in rows[x]) else math.nan for x in xs]
