@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 
 import vmrrt  # noqa: E402
 from vmrrt.app.provenance import git_commit  # noqa: E402
-from vmrrt.app.run import DEFAULT_HORIZON, execute_plans, run  # noqa: E402
+from vmrrt.app.run import DEFAULT_HORIZON, execute_plans, horizon_for, run  # noqa: E402
 from vmrrt.world.grade import Outcome  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -39,11 +39,12 @@ FLAGSHIP = os.path.join(ROOT, "scenes", "wam_occlusion.xml")
 SHOWN = ("SUCCESS", "OCCLUSION", "TIMEOUT", "INACCURATE")
 
 
-def cell(noise: float, outliers: float, seeds: int, rollouts: int, horizon: int) -> list[dict]:
-    """The rows of one (noise, outliers) cell: planned then direct rollouts."""
+def cell(noise: float, outliers: float, seeds: int, rollouts: int, horizon: int | None) -> list[dict]:
+    """The rows of one (noise, outliers) cell: planned then direct rollouts (``horizon`` None: the plans' own,
+    ``vmrrt.app.run.horizon_for``; each row records the horizon it ran with)."""
     rows = []
     plans = [vmrrt.plan(FLAGSHIP, seed=s, noise_px=noise, outlier_ratio=outliers) for s in range(seeds)]
-    base = dict(noise_px=noise, outlier_ratio=outliers, horizon=horizon)
+    base = dict(noise_px=noise, outlier_ratio=outliers, horizon=horizon if horizon is not None else DEFAULT_HORIZON)
     for p in plans:
         if not p.solved:
             rows += [dict(base, mode="planned", plan_seed=int(p.seed), rollout_seed=int(p.seed) * rollouts + j,
@@ -54,14 +55,16 @@ def cell(noise: float, outliers: float, seeds: int, rollouts: int, horizon: int)
         P = [p for p in solved for _ in range(rollouts)]
         rs = [int(p.seed) * rollouts + j for p in solved for j in range(rollouts)]
         g, r = execute_plans(FLAGSHIP, P, seeds=rs, noise_px=noise, outlier_ratio=outliers, horizon=horizon)
+        used = horizon if horizon is not None else horizon_for(max(len(p.q) for p in solved))
         for i, (p, s) in enumerate(zip(P, rs)):
-            rows.append(dict(base, mode="planned", plan_seed=int(p.seed), rollout_seed=s, outcome=Outcome(int(g.outcome[i])).name,
+            rows.append(dict(base, horizon=used, mode="planned", plan_seed=int(p.seed), rollout_seed=s,
+                             outcome=Outcome(int(g.outcome[i])).name,
                              final_error_px=float(g.final_error_px[i]), servo_noise_px=float(r.noise[i]),
                              margin_px=float(p.settings["margin_px"]), plan_measured_noise_px=p.settings.get("measured_noise_px"),
                              plan_time_s=float(p.plan_time_s)))
     d = run(FLAGSHIP, seed=0, rollouts=seeds * rollouts, noise_px=noise, outlier_ratio=outliers, direct=True, horizon=horizon)
     for i in range(seeds * rollouts):
-        rows.append(dict(base, mode="direct", plan_seed=None, rollout_seed=i, outcome=Outcome(int(d.grades.outcome[i])).name,
+        rows.append(dict(base, horizon=int(d.horizon), mode="direct", plan_seed=None, rollout_seed=i, outcome=Outcome(int(d.grades.outcome[i])).name,
                          final_error_px=float(d.grades.final_error_px[i]), servo_noise_px=None, margin_px=None))
     return rows
 
@@ -106,7 +109,9 @@ def main() -> None:
     ap.add_argument("--outliers", type=float, nargs="+", default=[0.0, 0.2, 0.4])
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--rollouts", type=int, default=4)
-    ap.add_argument("--horizon", type=int, default=DEFAULT_HORIZON)
+    ap.add_argument("--horizon", type=int, default=None,
+                    help="control steps per rollout (default: from the plan's length, vmrrt.app.run.horizon_for; "
+                         f"{DEFAULT_HORIZON} for direct UVS)")
     ap.add_argument("--out", default=os.path.join(ROOT, "experiments", "results", "noise_curve.json"))
     ap.add_argument("--fig", default=os.path.join(ROOT, "docs", "noise_curve.png"))
     ap.add_argument("--replot", action="store_true", help="only redraw the figure from --out")

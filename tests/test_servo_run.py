@@ -12,7 +12,7 @@ import pytest
 
 import vmrrt
 from vmrrt.world.grade import Outcome
-from vmrrt.app.run import EXECUTION_FIELDS, PLAN_FIELDS, execute_plans, run
+from vmrrt.app.run import DEFAULT_HORIZON, EXECUTION_FIELDS, PLAN_FIELDS, execute_plans, horizon_for, run
 from vmrrt.world.scenegen import check_flagship
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -109,7 +109,17 @@ def test_planned_execution_holds_under_a_noisy_camera():
     assert outcomes["OCCLUSION"] == 0, outcomes
 
 
+def test_the_horizon_follows_the_plans_length(planned):
+    # 600 steps per 16 waypoints of the padded plan: a long plan under a noisy camera is not cut off by a fixed budget
+    assert [horizon_for(k) for k in (1, 16, 17, 32, 33, 64)] == [600, 600, 1200, 1200, 2400, 2400]
+    assert planned.horizon == horizon_for(len(planned.plan.q)) and len(planned.plan.q) > 16
+    assert run(FLAGSHIP, seed=0, direct=True, horizon=None).horizon == DEFAULT_HORIZON
+
+
 def test_bad_input():
+    for bad_horizon in (0, -5, 2.5, True, "600"):
+        with pytest.raises(ValueError, match="horizon"):
+            run(FLAGSHIP, direct=True, horizon=bad_horizon)
     with pytest.raises(ValueError, match="rollouts"):
         run(FLAGSHIP, rollouts=0, direct=True)
     with pytest.raises(ValueError, match="direct"):

@@ -185,13 +185,25 @@ def plan_bucket(K: int) -> int:
     return max(MIN_BUCKET, 1 << max(0, int(K) - 1).bit_length())
 
 
+def horizon_for(K: int) -> int:
+    """Control steps for a plan of K waypoints: ``DEFAULT_HORIZON`` per ``MIN_BUCKET`` waypoints of its padded length
+    (600 up to 16 waypoints, 1200 up to 32, 2400 up to 64), so a long plan is not cut off for want of steps while
+    plans of one bucket still share a compilation. The direct baseline (no plan) gets ``DEFAULT_HORIZON``."""
+    return DEFAULT_HORIZON * (plan_bucket(K) // MIN_BUCKET)
+
+
+def _check_horizon(horizon) -> None:
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1):
+        raise ValueError(f"horizon must be an integer >= 1 step (or None: from the plan's length), got {horizon!r}")
+
+
 def rollout_keys(seed: int, rollouts: int) -> jax.Array:
     """Keys of rollouts ``seed … seed + rollouts − 1``: (R, 2) uint32."""
     return jax.vmap(jax.random.PRNGKey)(jnp.arange(seed, seed + rollouts))
 
 
 def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0.0, rollouts: int = 1,
-        direct: bool = False, plan=None, horizon: int = DEFAULT_HORIZON, settings: ServoSettings | None = None,
+        direct: bool = False, plan=None, horizon: int | None = None, settings: ServoSettings | None = None,
         estimator: str | None = None, margin_px: float | None = None, planner_settings=None,
         camera: str = "simulated") -> RunResult:
     """Plans (or loads ``plan``, or skips with ``direct``), executes ``rollouts`` UVS rollouts, grades them.
@@ -204,7 +216,8 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
       rollouts:         R >= 1 rollouts (noise seeds) of the same plan, executed in one call
       direct:           run the direct UVS baseline (exploratory motions at the start, straight to s*)
       plan:             a ``Plan``, or the path of a saved plan (``Plan.load``); None plans one
-      horizon:          control steps per rollout T
+      horizon:          control steps per rollout T (None: ``horizon_for`` the plan's length; ``DEFAULT_HORIZON``
+                        for the direct baseline)
       settings:         ``ServoSettings`` (None: defaults); the servo is never told ``noise_px``, it measures it
       estimator, margin_px, planner_settings: passed to ``vmrrt.plan`` when planning
       camera:           "simulated" (the world's measurement model; rollouts batched in one jitted call)
@@ -219,8 +232,7 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
     """
     if not isinstance(rollouts, (int, np.integer)) or rollouts < 1:
         raise ValueError(f"rollouts must be an integer >= 1, got {rollouts!r}")
-    if not isinstance(horizon, (int, np.integer)) or horizon < 1:
-        raise ValueError(f"horizon must be an integer >= 1 step, got {horizon!r}")
+    _check_horizon(horizon)
     if direct and plan is not None:
         raise ValueError("direct=True runs the baseline without a plan; do not pass plan as well")
     sc = resolve_scene(scene)
@@ -236,6 +248,7 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
         if not (np.all(np.isfinite(np.asarray(ps))) and np.all(np.isfinite(np.asarray(pJ)))):
             bad = np.flatnonzero(~np.isfinite(np.asarray(ps)).all(axis=(1, 2)))
             raise ValueError(f"the direct baseline could not see the whole target at start or goal (rollouts {bad.tolist()[:5]})")
+        horizon = DEFAULT_HORIZON if horizon is None else horizon
         per = 2 * spec.nq + 1
         plan_fields = dict(scene=sc.name, seed=int(seed), solved=None, plan_time_s=0.0, waypoints=0, path_q=[],
                            path_s=[], min_fov_margin_px=None, min_occlusion_margin_px=None,
@@ -253,11 +266,13 @@ def run(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 0
         plan_fields = dict(the_plan.as_dict())
         plan_fields["margin_px"] = (getattr(the_plan, "settings", None) or {}).get("margin_px")
         if not bool(the_plan.solved):
-            return RunResult(plan_fields, False, the_plan, None, None, None, settings, int(horizon))
+            return RunResult(plan_fields, False, the_plan, None, None, None, settings,
+                             DEFAULT_HORIZON if horizon is None else int(horizon))
         q_plan = np.asarray(the_plan.q)
         if q_plan.ndim != 2 or q_plan.shape[1] != spec.nq:
             raise ValueError(f"plan joint waypoints have shape {q_plan.shape}; the scene has nq = {spec.nq}")
         K = len(q_plan)
+        horizon = horizon_for(K) if horizon is None else horizon
         s, J, K = pad_plan(servo_waypoints(the_plan, spec.ns), np.asarray(the_plan.J), plan_bucket(K))
         if not np.all(np.isfinite(q_plan)):
             raise ValueError("plan joint waypoints must be finite (NaN in a waypoint's q)")
@@ -288,7 +303,7 @@ def _host_rollouts(camera, spec, settings, horizon, keys, q0, plan_s, plan_J, n_
 
 
 def execute_plans(scene, plans, *, seeds, noise_px: float = 0.0, outlier_ratio: float = 0.0,
-                  horizon: int = DEFAULT_HORIZON, settings: ServoSettings | None = None) -> tuple[Grades, Rollout]:
+                  horizon: int | None = None, settings: ServoSettings | None = None) -> tuple[Grades, Rollout]:
     """Executes several solved plans in one batched rollout call: rollout i runs ``plans[i]`` with key ``PRNGKey(seeds[i])``.
 
     Plans are padded to one common length (``plan_bucket`` of the longest), so B plans of any lengths
@@ -299,12 +314,13 @@ def execute_plans(scene, plans, *, seeds, noise_px: float = 0.0, outlier_ratio: 
       plans:         B solved ``Plan`` objects (repeat a plan to run it with several seeds)
       seeds:         B rollout seeds                                              (B,)
       noise_px, outlier_ratio: the camera
-      horizon:       control steps per rollout T
+      horizon:       control steps per rollout T (None: ``horizon_for`` the longest plan)
       settings:      ``ServoSettings`` (None: defaults)
 
     Returns:
       (``Grades`` (B,), ``Rollout`` (B,), with its trace)
     """
+    _check_horizon(horizon)
     plans, seeds = list(plans), np.asarray(seeds, np.int64).reshape(-1)
     if len(plans) == 0 or len(plans) != len(seeds):
         raise ValueError(f"execute_plans needs B >= 1 plans and as many seeds, got {len(plans)} plans and {len(seeds)} seeds")
@@ -316,6 +332,7 @@ def execute_plans(scene, plans, *, seeds, noise_px: float = 0.0, outlier_ratio: 
     settings = ServoSettings() if settings is None else settings
     ns = sc.spec.ns
     kmax = plan_bucket(max(len(p.q) for p in plans))
+    horizon = horizon_for(kmax) if horizon is None else horizon
     padded = [pad_plan(servo_waypoints(p, ns), np.asarray(p.J), kmax) for p in plans]
     s = np.stack([x[0] for x in padded])
     J = np.stack([x[1] for x in padded])
@@ -352,5 +369,5 @@ def _get_plan(scene: Scene, plan, **kw):
     return simulate.plan(scene, **kw)
 
 
-__all__ = ["EXECUTION_FIELDS", "PLAN_FIELDS", "RunResult", "Trajectories", "direct_inputs", "execute_plans", "plan_bucket", "resolve_scene",
+__all__ = ["EXECUTION_FIELDS", "PLAN_FIELDS", "RunResult", "Trajectories", "direct_inputs", "execute_plans", "horizon_for", "plan_bucket", "resolve_scene",
            "rollout_keys", "run", "world_for"]
