@@ -42,13 +42,14 @@ PANELS = {  # panel: (y label, log scale)
     "execution": ("execution success (95 % Wilson)", False),
     "clean": ("GT-clean solved paths (95 % Wilson)", False),
     "time": ("plan time, s (median, IQR)", True),
+    "time_all": ("plan time, s, every trial (median)", True),
     "margin": ("min true occlusion margin, px", False),
 }
 FIGURES = {  # sweep name: (x parameter, panels)
     "outliers": ("outlier_ratio", ("jacobian", "success", "execution", "clean", "time")),
     "noise": ("noise_px", ("jacobian", "success", "execution", "margin", "time")),
     "margin": ("margin_px", ("success", "execution", "clean", "margin", "time")),
-    "ompl": ("outlier_ratio", ("success", "clean", "time")),
+    "ompl": ("outlier_ratio", ("success", "clean", "time", "time_all")),
     "direct_vs_planned": ("experiment", ("execution",)),
 }
 
@@ -59,6 +60,8 @@ def _point(stat: dict, panel: str) -> tuple[float, float, float]:
         return stat["jacobian_error_median"], stat["jacobian_error_q1"], stat["jacobian_error_q3"]
     if panel == "time":
         return stat["time_median"], stat["time_q1"], stat["time_q3"]
+    if panel == "time_all":  # failed trials at the time they spent (OMPL's: its limit)
+        return stat["time_all_median"], stat["time_all_median"], stat["time_all_median"]
     if panel == "margin":
         return stat["true_margin_median"], stat["true_margin_q1"], stat["true_margin_q3"]
     if panel == "success":

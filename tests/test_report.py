@@ -75,6 +75,8 @@ def test_report_statistics_equal_the_hand_computed_example(hand_db, tmp_path):
     assert (s["success_lo"], s["success_hi"]) == pytest.approx((0.3006, 0.9544), abs=1e-4)
     # plan time over the solved trials 1, 2, 4 s: median 2, quartiles (linear) 1.5 and 3
     assert (s["time_median"], s["time_q1"], s["time_q3"]) == pytest.approx((2.0, 1.5, 3.0))
+    # every trial's time, the unsolved one's 9 s too (OMPL's convention): 1, 2, 4, 9 s, median 3
+    assert s["time_all_median"] == pytest.approx(3.0)
     assert (s["jacobian_error_median"], s["jacobian_error_q1"], s["jacobian_error_q3"]) == pytest.approx((0.2, 0.15, 0.3))
     assert s["correct"] == pytest.approx(2 / 3) and s["violations"] == 2
     # rollouts 2 + 2 + 1 with successes 2 + 1 + 0: 3 of 5
@@ -88,7 +90,7 @@ def test_report_statistics_equal_the_hand_computed_example(hand_db, tmp_path):
         rows = list(csv.DictReader(fh))
     assert len(rows) == 2 and float(rows[0]["time_median"]) == 2.0
     md = (out / "report.md").read_text()
-    assert "| vmrrt_tukey | wam_occlusion | 10 | 4 | 75% [0.301, 0.954] | 2 [1.5, 3] |" in md
+    assert "| vmrrt_tukey | wam_occlusion | 10 | 4 | 75% [0.301, 0.954] | 2 [1.5, 3] | 3 |" in md
 
 
 def test_report_command(hand_db, tmp_path, capsys):

@@ -26,7 +26,7 @@ from vmrrt.app.db import EXPERIMENT_COLUMNS
 Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 
 COLUMNS = ("planner", "experiment", "trials", "solved", "success", "success_lo", "success_hi", "time_median",
-           "time_q1", "time_q3", "correct", "violations", "jacobian_error_median", "jacobian_error_q1",
+           "time_q1", "time_q3", "time_all_median", "correct", "violations", "jacobian_error_median", "jacobian_error_q1",
            "jacobian_error_q3", "executed", "execution_success", "execution_lo", "execution_hi",
            "true_margin_median", "true_margin_q1", "true_margin_q3")
 
@@ -90,6 +90,9 @@ def summarise(params: list[str], runs: list[dict]) -> list[dict]:
         solved = sum(1 for r in rs if r.get("solved"))
         lo, hi = wilson(solved, n)
         tm, t1, t3 = _quartiles(r["time"] for r in rs if r.get("solved"))
+        # OMPL's convention for comparing planners of unequal success: every run's time, a failed one at what it
+        # spent (its time limit, for OMPL), so a planner cannot look fast by failing the hard problems
+        ta = _quartiles(r["time"] for r in rs)[0]
         jm, j1, j3 = _quartiles(r.get("jacobian_error") for r in rs)
         paths = [r for r in rs if r.get("solved")]
         correct = sum(1 for r in paths if r.get("correct_solution"))
@@ -99,7 +102,7 @@ def summarise(params: list[str], runs: list[dict]) -> list[dict]:
         elo, ehi = wilson(ok, rollouts)
         mm, m1, m3 = _quartiles(r.get("min_true_occlusion_margin_px") for r in ex)
         row = dict(planner=key[0], experiment=key[1], trials=n, solved=solved, success=solved / n, success_lo=lo,
-                   success_hi=hi, time_median=tm, time_q1=t1, time_q3=t3,
+                   success_hi=hi, time_median=tm, time_q1=t1, time_q3=t3, time_all_median=ta,
                    correct=correct / len(paths) if paths else math.nan,
                    violations=sum(r.get("gt_violation_count") or 0 for r in rs),
                    jacobian_error_median=jm, jacobian_error_q1=j1, jacobian_error_q3=j3, executed=rollouts,
@@ -120,13 +123,13 @@ def _fmt(v) -> str:
 
 def markdown(params: list[str], stats: list[dict]) -> str:
     head = ["planner", "scene", *params, "trials", "plan success [95 % CI]", "time s median [IQR]",
-            "GT-clean paths", "violations", "Jacobian error median [IQR]", "rollouts", "execution success [95 % CI]"]
+            "time s median, all trials", "GT-clean paths", "violations", "Jacobian error median [IQR]", "rollouts", "execution success [95 % CI]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in stats:
         cells = [s["planner"], s["experiment"], *(_fmt(s[p]) for p in params), str(s["trials"]),
                  f"{s['success']:.0%} [{_fmt(s['success_lo'])}, {_fmt(s['success_hi'])}]",
                  f"{_fmt(s['time_median'])} [{_fmt(s['time_q1'])}, {_fmt(s['time_q3'])}]",
-                 _fmt(s["correct"]), str(s["violations"]),
+                 _fmt(s["time_all_median"]), _fmt(s["correct"]), str(s["violations"]),
                  f"{_fmt(s['jacobian_error_median'])} [{_fmt(s['jacobian_error_q1'])}, {_fmt(s['jacobian_error_q3'])}]",
                  str(s["executed"]),
                  f"{_fmt(s['execution_success'])} [{_fmt(s['execution_lo'])}, {_fmt(s['execution_hi'])}]"]
