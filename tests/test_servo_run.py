@@ -74,13 +74,15 @@ def test_stand_in_plan_executes_on_flagship(planned):
 
 
 def test_direct_fields_and_trajectories():
-    res = run(FLAGSHIP, seed=0, rollouts=30, noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True, horizon=400)
+    res = run(FLAGSHIP, seed=0, rollouts=30, noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True)
+    assert res.horizon == DEFAULT_HORIZON  # no plan: the default horizon
     d = res.as_dict()
     assert d["solved"] is None and d["waypoints"] == 0 and d["path_q"] == [] and d["executed"] == 30
     assert d["failure_reasons"].get("OCCLUSION", 0) >= 27
     tr = res.trajectories
     assert np.all(tr.first_occluded[res.grades.outcome == Outcome.OCCLUSION] >= 0)
-    assert tr.s_measured.shape == (30, 400, 8) and tr.s_true.shape == (30, 401, 8)
+    T = DEFAULT_HORIZON
+    assert tr.s_measured.shape == (30, T, 8) and tr.s_true.shape == (30, T + 1, 8)
 
 
 @pytest.mark.slow
@@ -113,7 +115,6 @@ def test_the_horizon_follows_the_plans_length(planned):
     # 600 steps per 16 waypoints of the padded plan: a long plan under a noisy camera is not cut off by a fixed budget
     assert [horizon_for(k) for k in (1, 16, 17, 32, 33, 64)] == [600, 600, 1200, 1200, 2400, 2400]
     assert planned.horizon == horizon_for(len(planned.plan.q)) and len(planned.plan.q) > 16
-    assert run(FLAGSHIP, seed=0, direct=True, horizon=None).horizon == DEFAULT_HORIZON
 
 
 def test_bad_input():
