@@ -51,7 +51,11 @@ FIGURES = {  # sweep name: (x parameter, panels)
     "margin": ("margin_px", ("success", "execution", "clean", "margin", "time")),
     "ompl": ("outlier_ratio", ("success", "clean", "time", "time_all")),
     "direct_vs_planned": ("experiment", ("execution",)),
+    "ompl_single": ("outlier_ratio", ("success", "time")),
 }
+# a sweep whose figure also draws the planners of another database, renamed: ompl.toml's vmrrt plans in
+# batched calls of 8, ompl_single.toml the same problems one plan a call
+COMPANIONS = {"ompl": ("ompl_single", "one plan a call")}
 
 
 def _point(stat: dict, panel: str) -> tuple[float, float, float]:
@@ -84,8 +88,8 @@ def provenance(db: str) -> dict:
     return dict(git_commits=commits, devices=devices, hostnames=hosts)
 
 
-def draw(name: str, db: str, stats: list[dict], out: str) -> str:
-    """One figure of a sweep's statistics; returns its path."""
+def draw(name: str, db: str, stats: list[dict], out: str, also: str | None = None) -> str:
+    """One figure of a sweep's statistics (and of the database ``also``, whose rows are among ``stats``); returns its path."""
     x, panels = FIGURES.get(name, (None, ("success", "time")))
     params = _params(stats)
     if x is None or (x != "experiment" and x not in params):
@@ -120,7 +124,8 @@ def draw(name: str, db: str, stats: list[dict], out: str) -> str:
                 ax.set_ylim(-0.05, 1.05)
     axes[0][0].legend(fontsize=7)
     n = sum(s["trials"] for s in stats)
-    fig.suptitle(f"sweep {name}: {n} trials, {os.path.relpath(db, ROOT)}", fontsize=9)
+    dbs = os.path.relpath(db, ROOT) + (f" and {os.path.relpath(also, ROOT)}" if also else "")
+    fig.suptitle(f"sweep {name}: {n} trials, {dbs}", fontsize=9)
     fig.tight_layout()
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, f"sweep_{name}.png")
@@ -156,7 +161,13 @@ def main(argv=None) -> int:
         with open(os.path.join(args.results, f"{name}.json"), "w") as fh:
             json.dump(dict(db=os.path.relpath(db, ROOT), **provenance(db),
                            stats=[{k: _clean(v) for k, v in s.items()} for s in stats]), fh, indent=1)
-        print(draw(name, db, stats, args.docs))
+        shown, also = stats, None
+        if name in COMPANIONS and os.path.exists(os.path.join(args.results, f"{COMPANIONS[name][0]}.db")):
+            other, label = COMPANIONS[name]
+            also = os.path.join(args.results, f"{other}.db")
+            o_params, o_runs = load_runs(also)
+            shown = stats + [dict(s, planner=f"{s['planner']} ({label})") for s in summarise(o_params, o_runs)]
+        print(draw(name, db, shown, args.docs, also))
     return 0
 
 
