@@ -237,3 +237,20 @@ def test_sigkill_of_the_real_command_then_resume(reference, tmp_path):
     assert f"{6 - c['runs']} trials run" in r.stdout
     with Database(db) as store:
         assert _stable(store.rows()) == _stable(rows)
+
+
+def test_plan_cell_plans_one_a_call_on_a_cpu_and_in_one_batch_elsewhere(monkeypatch):
+    """On a CPU a batched call plans slower per plan than single calls (``trials.plan_cell``): the group's seeds
+    go to ``vmrrt.plan`` one by one, in order; on an accelerator to one ``vmrrt.plan_batch``."""
+    calls = []
+    monkeypatch.setattr(trials.simulate, "plan", lambda scene, seed, **kw: calls.append(("plan", seed, kw)) or seed)
+    monkeypatch.setattr(trials.simulate, "plan_batch",
+                        lambda scene, seeds, **kw: calls.append(("batch", seeds, kw)) or list(seeds))
+    kw = dict(outlier_ratio=0.2, noise_px=0.5, settings=None)
+    monkeypatch.setattr(trials.jax, "default_backend", lambda: "cpu")
+    assert trials.plan_cell(FLAGSHIP, [3, 5], **kw) == [3, 5]
+    assert calls == [("plan", 3, kw), ("plan", 5, kw)]
+    calls.clear()
+    monkeypatch.setattr(trials.jax, "default_backend", lambda: "gpu")
+    assert trials.plan_cell(FLAGSHIP, [3, 5], **kw) == [3, 5]
+    assert calls == [("batch", [3, 5], kw)]

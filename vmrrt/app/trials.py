@@ -1,8 +1,8 @@
 """Trials run: one group of trials (one scene, cell, planner and estimator, several seeds) is one call.
 
 ``run_group`` is what every executor calls, in-process, in a spawned worker or as a Ray task. vmrrt's
-trials of a group plan in one ``plan_cell`` call (a loop over ``vmrrt.plan`` today; the batched
-``vmrrt.plan_batch`` takes its place there without changing a row). A row has exactly the columns
+trials of a group plan in one ``plan_cell`` call: one ``vmrrt.plan_batch`` over the group's seeds on an
+accelerator, one plan a call on a CPU (faster there, see ``plan_cell``). A row has exactly the columns
 ``vmrrt.app.db.RUN_NAMES``. A trial whose planner raises is stored as ``status`` CRASH (or
 INVALID_START / INVALID_GOAL for a problem the camera cannot pose) with the error in
 ``failure_reason``: it fails the same way again, so a resumed sweep does not retry it.
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 
+import jax
 import numpy as np
 
 from vmrrt.app import simulate
@@ -90,8 +91,12 @@ def plan_cell(scene, seeds, *, outlier_ratio: float = 0.0, noise_px: float = 0.0
               settings: PlannerSettings | None = None) -> list:
     """vmrrt's plans of one cell for several seeds: the one place a sweep calls the planner.
 
-    One ``vmrrt.plan_batch`` call: the group's seeds plan in one compiled loop (each plan's
-    ``plan_time_s`` is the batch's wall time over its plans).
+    On an accelerator, one ``vmrrt.plan_batch`` call: the group's seeds plan in one compiled loop (each
+    plan's ``plan_time_s`` is the batch's wall time over its plans, and the batch shares one margin). On a
+    CPU the seeds plan one a call, in order, as ``vmrrt.plan`` (each with its own time and margin): under
+    ``vmap`` every slot pays for the branches of all, and the 2-core CPU planned the OMPL sweep's problems
+    at 1.31 and 2.02 s a plan in calls of 8 against 0.86 and 0.89 s one a call
+    (``experiments/results/ompl.db``, ``ompl_single.db``).
 
     Args:
       scene:         a ``Scene`` or a scene path
@@ -102,8 +107,10 @@ def plan_cell(scene, seeds, *, outlier_ratio: float = 0.0, noise_px: float = 0.0
     Returns:
       one ``Plan`` per seed, in the order of ``seeds``.
     """
-    return simulate.plan_batch(scene, seeds=[int(s) for s in seeds], outlier_ratio=outlier_ratio, noise_px=noise_px,
-                               settings=settings)
+    kw = dict(outlier_ratio=outlier_ratio, noise_px=noise_px, settings=settings)
+    if jax.default_backend() == "cpu":
+        return [simulate.plan(scene, seed=int(s), **kw) for s in seeds]
+    return simulate.plan_batch(scene, seeds=[int(s) for s in seeds], **kw)
 
 
 def _failed(row: dict, e: Exception) -> None:
