@@ -184,8 +184,9 @@ def test_path_order_across_trees_and_save_load(pinhole, tmp_path):
     path = tmp_path / "plan.npz"
     p.save(path)
     p2 = Plan.load(path)
-    for f in ("q", "s", "o", "J", "edge_fov_margin", "edge_occlusion_margin", "tree_sizes"):
+    for f in ("q", "s", "o", "J", "edge_fov_margin", "edge_occlusion_margin", "tree_sizes", "outlier_q"):
         np.testing.assert_array_equal(getattr(p, f), getattr(p2, f))
+    assert p.outlier_q.shape == (p.outliers_detected, p.q.shape[1])
     for n in ("solved", "failure_reason", "rounds", "samples", "measurements", "outliers_detected", "plan_time_s",
               "settings", "seed", "scene"):
         assert getattr(p, n) == getattr(p2, n), n

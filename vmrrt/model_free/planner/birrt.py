@@ -190,7 +190,8 @@ def _finish(spec: Spec, st: PlannerSettings, r: dict, finished: dict | None, *, 
         edge_fov_margin=fov, edge_occlusion_margin=occ, rounds=r["rounds"], samples=r["samples"],
         tree_sizes=np.array([len(t["q"]) for t in trees], np.int64), raw_waypoints=raw, mode=r["mode"],
         measurements=int(stats["measurements"]), exploratory_motions=int(stats["exploratory_motions"]),
-        outliers_detected=int(np.sum(label == 2)), outliers_replaced=int(stats["outliers_replaced"]),
+        outliers_detected=int(np.sum(label == 2)), outlier_q=np.asarray(r["outlier_q"], np.float32),
+        outliers_replaced=int(stats["outliers_replaced"]),
         outliers_dropped=int(stats["outliers_dropped"]), jacobians_replaced=int(swapped.sum()),
         device_time_s=r["device_s"], explore_time_s=r["explore_s"],
         trees={"start": trees[0], "goal": trees[1]}, settings=dataclasses.asdict(st),
@@ -211,7 +212,8 @@ def _result(s, st: PlannerSettings, times: dict) -> dict:
     stats = {n.name.lower(): int(s.stats[n]) for n in Stat}
     return dict(trees=trees, path_nodes=K if path is not None else None, path=path,
                 failure=None if path is not None else status.describe(st), reasons=reasons, stats=stats,
-                rounds=int(s.rounds), samples=int(s.samples), label=s.label[: int(s.count)], **times)
+                rounds=int(s.rounds), samples=int(s.samples), label=s.label[: int(s.count)],
+                outlier_q=s.mq[: int(s.count)][s.label[: int(s.count)] == 2], **times)
 
 
 def _failure(r) -> str:

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-_ARRAYS = ("q", "s", "o", "J", "edge_fov_margin", "edge_occlusion_margin", "tree_sizes")
+_ARRAYS = ("q", "s", "o", "J", "edge_fov_margin", "edge_occlusion_margin", "tree_sizes", "outlier_q")
 _TREE_FIELDS = ("q", "y", "J", "inlier", "parent", "row", "alive")
 
 
@@ -36,6 +36,7 @@ class Plan:
       measurements:          readings taken (teaching, prefill, exploration)
       exploratory_motions:   readings taken by exploratory motions
       outliers_detected:     memory samples labelled outlier
+      outlier_q:             their joint angles, rad                             (outliers_detected, nq)
       outliers_replaced:     matches replaced by an inlier neighbour
       outliers_dropped:      matches dropped (no inlier neighbour)
       jacobians_replaced:    raw waypoints whose gross Jacobian estimate took a path neighbour's
@@ -78,6 +79,7 @@ class Plan:
     settings: dict = dataclasses.field(default_factory=dict)
     mode: str = ""
     batch_time_s: float = 0.0
+    outlier_q: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0), np.float32))
 
     @property
     def waypoints(self) -> int:
@@ -142,7 +144,7 @@ class Plan:
     def load(cls, path) -> "Plan":
         """Reads a plan written by ``save``."""
         with np.load(path, allow_pickle=False) as z:
-            kw = {n: z[n] for n in _ARRAYS}
+            kw = {n: z[n] for n in _ARRAYS if n in z.files}  # outlier_q: plans saved before it have none
             for f in dataclasses.fields(cls):
                 key = "meta_" + f.name
                 if key in z.files:
