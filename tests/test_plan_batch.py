@@ -23,7 +23,7 @@ ST = PlannerSettings()
 
 def _same(a, b):
     assert a.solved == b.solved and a.rounds == b.rounds and a.samples == b.samples and a.measurements == b.measurements
-    for n in ("q", "s", "o", "J", "tree_sizes"):
+    for n in ("q", "s", "o", "J", "tree_sizes", "outlier_q"):
         np.testing.assert_array_equal(getattr(a, n), getattr(b, n), err_msg=n)
 
 
@@ -44,6 +44,7 @@ def test_plan_batch_plans_each_seed_against_ground_truth_and_repeats_itself():
         if p.solved:
             assert path_violations(grader, p.q, 20) == [], p.seed
         assert p.batch_time_s > 0 and p.plan_time_s == pytest.approx(p.batch_time_s / 8)
+        assert p.outlier_q.shape == (p.outliers_detected, 4) and p.outliers_detected > 0  # 20 % outliers: some labelled
     again = vmrrt.plan_batch(scene, seeds=range(8), outlier_ratio=0.2, noise_px=0.5, settings=ST)
     for a, b in zip(plans, again):
         _same(a, b)

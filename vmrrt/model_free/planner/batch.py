@@ -145,8 +145,9 @@ def run_batch(observer, spec: Spec, states: PlannerState, st: PlannerSettings, m
     buf = buf.replace(status=np.where(order < n, buf.status, np.int32(Status.ROUNDS)).astype(np.int32))
     buf = jax.device_put(buf, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS)))
     buf = _plans(spec, cst, mesh, S // D, buf, pvec, obs)
-    # what the plans are made of (birrt._result): the memory itself stays on the device
-    fetched = jax.device_get(buf.replace(mq=None, my=None, mv=None, free=None, node_of=None))
+    # what the plans are made of (birrt._result): of the memory only its joint angles (the outlier-labelled
+    # samples' are Plan.outlier_q), the readings stay on the device
+    fetched = jax.device_get(buf.replace(my=None, mv=None, free=None, node_of=None))
     at = {int(i): k for k, i in enumerate(order)}
     out = [jax.tree.map(lambda a: a[at[i]], fetched) for i in range(n)]
     wall = time.perf_counter() - t0
