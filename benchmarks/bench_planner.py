@@ -33,7 +33,7 @@ import numpy as np
 
 import vmrrt
 from vmrrt.app.simulate import plan_problem
-from vmrrt.app.worlds import observer_of, world_for
+from vmrrt.app.worlds import world_for
 from vmrrt.model_free.planner import PlannerSettings, plan_batch_with, plan_with
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -165,7 +165,7 @@ def _plans(job, seeds, on_row=None) -> tuple[float, float, list[dict]]:
     path, outliers, noise, overrides, mode, batch = job
     st = PlannerSettings(**overrides)
     scene = vmrrt.load_scene(path)
-    observer = observer_of(world_for(scene, noise, outliers))
+    observer = world_for(scene, noise, outliers).observer()
 
     def one(seed):
         pr = plan_problem(scene, observer, seed, st)

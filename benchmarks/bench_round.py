@@ -21,7 +21,7 @@ import numpy as np
 
 import vmrrt
 from vmrrt.app.simulate import plan_problem
-from vmrrt.app.worlds import observer_of, world_for
+from vmrrt.app.worlds import world_for
 from vmrrt.model_free.planner import PlannerSettings, Status, loop
 from vmrrt.model_free.planner.proposals import param_vector
 from vmrrt.model_free.planner.rounds import explore_rows
@@ -47,7 +47,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     scene = vmrrt.load_scene(os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
     st = PlannerSettings(max_rounds=10_000)
-    obs = observer_of(world_for(scene, 0.5, args.outliers))
+    obs = world_for(scene, 0.5, args.outliers).observer()
     pr = plan_problem(scene, obs, args.seed, st)
     s = loop.initial_state(scene.spec, pr["start_y"], pr["goal_s"], pr["memory"], start_q=pr["start_q"],
                            goal_q=pr["goal_q"], settings=st, key=jax.random.key(args.seed))

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 import vmrrt
 from vmrrt.app.simulate import plan_problem
-from vmrrt.app.worlds import observer_of, world_for
+from vmrrt.app.worlds import world_for
 from vmrrt.model_free.planner import PlannerSettings, loop
 from vmrrt.model_free.planner.proposals import param_vector
 from vmrrt.model_free.planner.rounds import explore_rows
@@ -74,7 +74,7 @@ def main(argv=None):
     begun = results_io.start()
     scene = vmrrt.load_scene(os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
     st = PlannerSettings(max_rounds=10_000)
-    obs = observer_of(world_for(scene, 0.5, 0.2))
+    obs = world_for(scene, 0.5, 0.2).observer()
     pr = plan_problem(scene, obs, args.seed, st)
     s = loop.initial_state(scene.spec, pr["start_y"], pr["goal_s"], pr["memory"], start_q=pr["start_q"],
                            goal_q=pr["goal_q"], settings=st, key=jax.random.key(args.seed))

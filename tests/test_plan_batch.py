@@ -63,13 +63,13 @@ import jax
 import numpy as np
 import vmrrt
 from vmrrt.app.simulate import plan_problem
-from vmrrt.app.worlds import observer_of, world_for
+from vmrrt.app.worlds import world_for
 from vmrrt.model_free.planner import PlannerSettings, plan_batch_with
 from vmrrt.world.grade import path_violations
 assert jax.local_device_count() == 4, jax.devices()
 scene = vmrrt.load_scene(sys.argv[1])
 st = PlannerSettings()
-obs = observer_of(world_for(scene, 0.5, 0.2))
+obs = world_for(scene, 0.5, 0.2).observer()
 problems = [plan_problem(scene, obs, seed, st) for seed in range(8)]
 a = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=True)  # one slot on each of 4 devices
 again = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=True)

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 import vmrrt
-from vmrrt.app.worlds import observer_of
 from vmrrt.model_free.compile_clock import TRACES, compile_count
 from vmrrt.model_free.memory import Memory
 from vmrrt.model_free.planner import Plan, PlannerSettings, define, loop, plan_with
@@ -36,7 +35,7 @@ SHORT = PlannerSettings(max_rounds=12)  # a round budget: reproducible, cheap
 def flagship():
     scene = vmrrt.load_scene(FLAGSHIP)
     world = vmrrt.World(scene, noise_px=0.5, outlier_ratio=0.2)
-    problem = define(jax.random.key(1), observer_of(world), scene.spec, scene.start_q, scene.goal_q, SHORT)
+    problem = define(jax.random.key(1), world.observer(), scene.spec, scene.start_q, scene.goal_q, SHORT)
     return scene, world, problem
 
 

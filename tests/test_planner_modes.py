@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import vmrrt
-from vmrrt.app.worlds import observer_of, world_for
+from vmrrt.app.worlds import world_for
 from vmrrt.model_free.planner import PlannerSettings, define, plan_with
 from vmrrt.model_free.planner.loop import traceable
 
@@ -58,7 +58,7 @@ def test_a_numpy_observer_plans_in_host_mode():
 @pytest.mark.parametrize("outliers", [0.0, 0.2])
 def test_device_mode_equals_host_mode_bit_for_bit(outliers):
     scene = vmrrt.load_scene(FLAGSHIP)
-    observer = observer_of(world_for(scene, 0.5, outliers))
+    observer = world_for(scene, 0.5, outliers).observer()
     st = PlannerSettings()
     for seed in range(3):
         problem = define(jax.random.fold_in(jax.random.key(seed), 0), observer, scene.spec, scene.start_q, scene.goal_q, st)

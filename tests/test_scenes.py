@@ -4,7 +4,9 @@ import jax
 import numpy as np
 import pytest
 
+from vmrrt.model_free.compile_clock import compile_count
 from vmrrt.world import scenegen
+from vmrrt.world.camera import World
 from vmrrt.world.scenegen import MIN_OCCLUDED_FRACTION, MIN_PATH_MARGIN_PX, check_flagship, direct_servo
 from vmrrt.world.truth import Truth
 
@@ -52,3 +54,36 @@ def test_variants_differ_and_are_seeded(variants, tmp_path):
     assert len(np.unique(starts.round(4), axis=0)) == N_VARIANTS
     scene, _ = scenegen.generate(3, str(tmp_path))
     np.testing.assert_allclose(scene.start_q, variants[3][0].start_q)
+
+
+def test_variants_share_the_camera_and_measure_their_own_scene(variants, flagship, world):
+    """Every variant runs on the flagship's compiled camera (its scene's numbers are arguments), yet measures its own
+    target and obstacle: true features and 3D occlusion equal C MuJoCo's for each variant."""
+    for scene, _ in variants[:4]:
+        w, c, nt = World(scene), Truth(scene), scene.spec.ntarget
+        assert w.camera is world.camera
+        path = direct_servo(c, scene.start_q, c.features(scene.goal_q)[:nt].ravel())  # it runs behind the obstacle
+        q = path[np.linspace(0, len(path) - 1, 64).astype(int)].astype(np.float32)
+        uv = np.array([c.features(qi.astype(np.float64)).ravel() for qi in q])
+        np.testing.assert_allclose(np.asarray(w.features(q)), uv, atol=0.05)
+        hidden = np.array([c.hidden(qi.astype(np.float64))[0] for qi in q])
+        assert np.mean(np.asarray(w.occlusion(q)[0]) == hidden) >= 0.99  # rays grazing an edge may round either way
+        assert hidden[:, :nt].any(), "the sample must see the variant's obstacle hide a target point"
+
+
+def test_a_second_variant_compiles_nothing(variants):
+    """Plans, execution and the direct baseline of a variant compile nothing once another variant's have run, and
+    the plans pass the dense ground-truth re-check of their own scene."""
+    from vmrrt import plan
+    from vmrrt.app.run import run
+    from vmrrt.world.grade import path_violations
+
+    counts = []
+    for scene, _ in variants[:2]:
+        n = compile_count()
+        p = plan(scene, seed=0, outlier_ratio=0.1, noise_px=0.5)
+        run(scene, seed=0, rollouts=2, plan=p, outlier_ratio=0.1, noise_px=0.5)
+        run(scene, seed=0, rollouts=2, direct=True, outlier_ratio=0.1, noise_px=0.5)
+        counts.append(compile_count() - n)
+        assert p.solved and path_violations(World(scene), p.q) == []
+    assert counts[1] == 0, counts

@@ -124,7 +124,8 @@ def test_reduced_kinematics_and_rays_match_mjx(path):
     """vmrrt.world.kinematics.Chain and Rays (what the world computes) against mjx.kinematics + camlight + mjx.ray."""
     from vmrrt.world.kinematics import Chain, Rays, mjx, quat_mat, ray_geoms
     scene = load_scene(path)
-    cam, m = World(scene).camera, scene.model
+    w = World(scene)
+    cam, m = w.camera, scene.model
     mm = mjx.put_model(m, impl="jax")
     d0 = mjx.make_data(mm)
     geoms = ray_geoms(m, RAY_GROUPS)
@@ -138,10 +139,10 @@ def test_reduced_kinematics_and_rays_match_mjx(path):
         return pos, d.cam_xmat[scene.camera_id], pts, d.geom_xpos[geoms], d.geom_xmat[geoms], dist, gid
 
     def mine(q):
-        poses, world, _, pos = cam.camera_points(q)
+        poses, world, _, pos = cam.camera_points(w.params, q)
         _, rot = Chain.frame(poses, *cam.cam_frame)
         frames = [Chain.frame(poses, m.geom_bodyid[g], m.geom_pos[g], quat_mat(m.geom_quat[g])) for g in geoms]
-        dist, gid = rays(pos, world, frames)
+        dist, gid = rays(pos, world, frames, [m.geom_size[g] for g in geoms])
         gpos = jnp.stack([jnp.stack([jnp.asarray(c, q.dtype) for c in f[0]]) for f in frames])
         gmat = jnp.stack([jnp.asarray(f[1], q.dtype) for f in frames])
         return jnp.stack(pos), jnp.asarray(rot, q.dtype), jnp.stack(world, -1), gpos, gmat, dist, gid

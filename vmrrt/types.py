@@ -31,6 +31,12 @@ Observer = Callable[[jax.Array, jax.Array], jax.Array]
 a point is not delivered). The simulated world's ``World.observer()`` is one; a real camera is another."""
 
 
+def as_pytree(observer) -> jax.tree_util.Partial:
+    """A JAX observer as a pytree (``jax.tree_util.Partial``): its bound arrays (a world's scene numbers, noise and
+    outlier ratio) are traced arguments of the programs it is passed to, its function their compilation key."""
+    return observer if isinstance(observer, jax.tree_util.Partial) else jax.tree_util.Partial(observer)
+
+
 def _static(default=dataclasses.MISSING):
     return dataclasses.field(default=default, metadata=dict(static=True))
 
@@ -140,4 +146,4 @@ def _describe(cls, bits: int) -> str:
     return "|".join(names) if names else "FREE"
 
 
-__all__ = ["Spec", "Observation", "Observer", "Reason"]
+__all__ = ["Spec", "Observation", "Observer", "Reason", "as_pytree"]

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import os
 
 import jax
@@ -133,7 +134,7 @@ def _finite(x) -> float | None:
     return x if np.isfinite(x) else None
 
 
-_ROLLOUTS, _DIRECTS = LRU(32), LRU(16)
+_ROLLOUTS = LRU(32)
 
 
 def _world_key(world: World) -> tuple:
@@ -153,22 +154,22 @@ def _rollout_fn(world: World, settings: ServoSettings, horizon: int, shared: boo
 
 
 def _direct_fn(world: World):
-    """The jitted direct-baseline inputs of (scene, noise, outliers)."""
+    """The direct-baseline inputs of a world: ``keys (R,) -> (plan_s, plan_J)``, one program for every world of a scene
+    and of its variants (the observer, start and goal are arguments)."""
+    sc, obs = world.scene, world.observer()
+    start, goal = jnp.asarray(sc.start_q, jnp.float32), jnp.asarray(sc.goal_q, jnp.float32)
+    return lambda keys: _direct_program(sc.spec)(obs, start, goal, keys)
 
-    def make():
-        obs, scene = world.observer(), world.scene
 
-        def one(key):
-            return direct_start(jax.random.fold_in(key, 1), obs, scene.spec, scene.start_q, scene.goal_q,
-                                delta=DIRECT_DELTA, repeats=DIRECT_REPEATS)
+@functools.lru_cache(maxsize=8)
+def _direct_program(spec):
+    def batch(obs, start, goal, keys):
+        TRACES["direct"] += 1
+        one = lambda key: direct_start(jax.random.fold_in(key, 1), obs, spec, start, goal,  # noqa: E731
+                                       delta=DIRECT_DELTA, repeats=DIRECT_REPEATS)
+        return jax.vmap(one)(keys)
 
-        def batch(keys):
-            TRACES["direct"] += 1
-            return jax.vmap(one)(keys)
-
-        return jax.jit(batch)
-
-    return _DIRECTS.get(_world_key(world), make)
+    return jax.jit(batch)
 
 
 def servo_waypoints(plan, ns: int) -> np.ndarray:

@@ -13,7 +13,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from vmrrt.app.worlds import observer_for, observer_of, resolve_scene, world_for
+from vmrrt.app.worlds import observer_for, resolve_scene, world_for
 from vmrrt.model_free.margin import margin_for, repeat_noise
 from vmrrt.model_free.planner.birrt import plan_batch_with, plan_with
 from vmrrt.model_free.planner.plan import Plan
@@ -107,7 +107,7 @@ def plan_batch(scene, *, seeds, outlier_ratio: float = 0.0, noise_px: float = 0.
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("plan_batch needs at least one seed")
-    observer = observer_of(world_for(sc, noise_px, outlier_ratio))
+    observer = world_for(sc, noise_px, outlier_ratio).observer()
     problems = [plan_problem(sc, observer, s, st) for s in seeds]
     sigmas = np.array([measured_noise(p) for p in problems])
     sigma = float(np.median(sigmas[np.isfinite(sigmas)])) if np.isfinite(sigmas).any() else float("nan")

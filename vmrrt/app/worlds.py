@@ -10,9 +10,6 @@ import collections
 import functools
 import os
 
-import jax
-import jax.numpy as jnp
-
 from vmrrt.world.camera import World, scene_key
 from vmrrt.world.scene import Scene, load_scene
 
@@ -80,26 +77,6 @@ def close_rendered() -> None:
     _RENDERED.clear()
 
 
-_READINGS = LRU(16)  # one readings function per camera: the compiled plan is keyed on it
-
-
-def observer_of(world) -> jax.tree_util.Partial:
-    """The world's ``observer()`` as a pytree: ``(key, q) -> y`` with the noise and the outlier ratio as bound
-    arrays, so that the compiled plan takes them as values (one compilation serves every world of a scene).
-
-    It measures as ``world.observer()`` does (the camera's traced measurement model)."""
-    cam = world.camera
-
-    def make():
-        def readings(noise_px, outlier_ratio, key, q):
-            return cam._observe(key, jnp.asarray(q, jnp.float32), noise_px, outlier_ratio).y
-
-        return readings
-
-    fn = _READINGS.get(cam, make)
-    return jax.tree_util.Partial(fn, jnp.float32(world.noise_px), jnp.float32(world.outlier_ratio))
-
-
 def observer_for(scene, camera: str = "simulated", noise_px: float = 0.0, outlier_ratio: float = 0.0):
     """The planning side's camera of a scene: the simulated world's ``observer()`` (a JAX function), or
     the rendered camera (``vmrrt.world.rendered.RenderedCamera``: MuJoCo renders, a tracker finds the
@@ -108,7 +85,7 @@ def observer_for(scene, camera: str = "simulated", noise_px: float = 0.0, outlie
     if camera not in CAMERAS:
         raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
     if camera == "simulated":
-        return observer_of(world_for(scene, noise_px, outlier_ratio))
+        return world_for(scene, noise_px, outlier_ratio).observer()
     if noise_px or outlier_ratio:
         raise ValueError("the rendered camera's noise and outliers come from its tracker: give noise_px = outlier_ratio = 0")
     from vmrrt.world.rendered import RenderedCamera  # OpenCV and the renderer load only when used
@@ -117,4 +94,4 @@ def observer_for(scene, camera: str = "simulated", noise_px: float = 0.0, outlie
     return _RENDERED.get(scene_key(sc), lambda: RenderedCamera(sc))
 
 
-__all__ = ["CAMERAS", "LRU", "close_rendered", "observer_for", "observer_of", "resolve_scene", "world_for"]
+__all__ = ["CAMERAS", "LRU", "close_rendered", "observer_for", "resolve_scene", "world_for"]

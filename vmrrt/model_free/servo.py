@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -70,7 +71,7 @@ from vmrrt.model_free.explore import explore
 from vmrrt.model_free.linalg import cholesky_solve
 from vmrrt.model_free import track
 from vmrrt.model_free.teach import median_observer, teach_median
-from vmrrt.types import Observer, Spec
+from vmrrt.types import Observer, Spec, as_pytree
 
 
 
@@ -483,14 +484,24 @@ def make_rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizo
 
     With ``shared_plan`` the plan arrays are unbatched (one plan for every rollout: (Kmax, ns),
     (Kmax, ns, nq), (), (Kmax, nq)); otherwise they carry the batch axis B. ``plan_q`` None: the
-    image-only law. Compiles once per shape.
+    image-only law. Compiles once per shape; the observer is an argument of the program (``as_pytree``),
+    so observers of one function (every world of a scene and of its variants) share the compilation.
     """
     if horizon < 1:
         raise ValueError(f"servo horizon must be >= 1 step, got {horizon}")
+    program, obs = _rollout_program(spec, settings, int(horizon), bool(record), bool(shared_plan)), as_pytree(observer)
 
     def run(keys, q0, plan_s, plan_J, n_wp, plan_q=None):
+        return program(obs, keys, q0, plan_s, plan_J, n_wp, plan_q)
+
+    return run
+
+
+@functools.lru_cache(maxsize=32)
+def _rollout_program(spec: Spec, settings: ServoSettings, horizon: int, record: bool, shared_plan: bool):
+    def run(observer, keys, q0, plan_s, plan_J, n_wp, plan_q=None):
         TRACES["rollout"] += 1
-        one = lambda k, q, s, J, n, pq: rollout(observer, spec, settings, horizon, record, k, q, s, J, n, pq)
+        one = lambda k, q, s, J, n, pq: rollout(observer, spec, settings, horizon, record, k, q, s, J, n, pq)  # noqa: E731
         axes = (0, 0, None, None, None, None) if shared_plan else 0
         return jax.vmap(one, in_axes=axes)(keys, q0, plan_s, plan_J, n_wp, plan_q)
 

@@ -20,6 +20,7 @@ import functools
 import hashlib
 import os
 import weakref
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +29,7 @@ import numpy as np
 
 from vmrrt.world.kinematics import Chain, Rays, quat_mat, ray_geoms
 from vmrrt.world.scene import Scene, load_scene
-from vmrrt.types import Observation, Observer
+from vmrrt.types import Observation
 
 
 RAY_GROUPS = (1, 1, 1, 0, 0, 0)  # geom groups the visibility rays see: markers (group 3) are excluded
@@ -36,40 +37,71 @@ OCCLUSION_EPS = 1e-3              # a point is hidden iff 0 <= ray distance < 1 
 BEHIND_M = 1e-4                   # a geom on the camera's body this far behind the image plane can hide nothing in front
 
 
-class Camera:
-    """The compiled MJX kinematics, projection, rays and measurement model of one scene (the one batched camera).
+class SceneParams(NamedTuple):
+    """The numbers of a scene that its camera's programs take as arguments (float32): where the geoms and feature
+    sites welded to the world are, and how big the ray geoms are. Scenes that differ only in these (the target
+    and the obstacle of ``vmrrt.world.scenegen``'s variants) share every compiled program, the planner's included.
 
-    Shared by every ``World`` of the scene (noise and outlier ratio are traced arguments), so a
-    second world of the same scene compiles nothing. Only what the camera needs is computed
+    Rows of sites and geoms on moving bodies are not used: those come from the joints.
+
+    Attributes:
+      site_xpos: world position of each feature site                               (npts, 3)
+      geom_xpos: world position of each geom the rays are cast against              (G, 3)
+      geom_xmat: its orientation, rows of the rotation matrix                         (G, 3, 3)
+      geom_size: its ``geom_size``                                                    (G, 3)
+    """
+
+    site_xpos: jax.Array
+    geom_xpos: jax.Array
+    geom_xmat: jax.Array
+    geom_size: jax.Array
+
+
+class Camera:
+    """The compiled MJX kinematics, projection, rays and measurement model of one arm and camera (the one batched camera).
+
+    Shared by every ``World`` whose scene has the same arm, camera and kinds of ray geoms: the scene's own
+    numbers (``SceneParams``), the noise and the outlier ratio are traced arguments, so a second world of
+    the scene, or of a variant, compiles nothing. Only what the camera needs is computed
     (``vmrrt.world.kinematics.Chain``, ``Rays``): the bodies that move the camera or carry a feature site or a
     geom the rays can hit; rays are cast against the geoms ``mjx.ray`` would test with ``RAY_GROUPS``,
     less those that provably never hide a point (see ``_ray_sets``).
     """
 
     def __init__(self, scene: Scene):
-        self.scene, self.spec = scene, scene.spec
+        self.spec = scene.spec
         m = scene.model
-        if int(m.cam_mode[scene.camera_id]) != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
-            raise ValueError(f"{scene.path!r}: camera 'eye' must be fixed to its body (mode 'fixed')")
+        _check_camera(scene)
         width, height = scene.spec.image_size
         self._size = jnp.array([width, height], jnp.float32)
         self._f = float((height / 2.0) / np.tan(np.deg2rad(scene.fovy) / 2.0))
-        d = mujoco.MjData(m)
-        d.qpos[:] = scene.qpos_default
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_camlight(m, d)
-        self._occl_geoms, self._vis_geoms = _ray_sets(scene, d)
-        self._sites, cam = np.asarray(scene.site_ids), scene.camera_id
-        bodies = np.concatenate([m.site_bodyid[self._sites], m.cam_bodyid[[cam]], m.geom_bodyid[self._occl_geoms]])
+        self._occl_geoms, self._vis_geoms = _ray_sets(scene, _cdata_at(scene))
+        self._row = {int(g): i for i, g in enumerate(self._occl_geoms)}
+        static = m.body_weldid == 0
+        self._site_frame = [None if static[m.site_bodyid[i]] else (int(m.site_bodyid[i]), m.site_pos[i], np.eye(3))
+                            for i in scene.site_ids]
+        self._geom_frame = {int(g): None if static[m.geom_bodyid[g]] else (int(m.geom_bodyid[g]), m.geom_pos[g], quat_mat(m.geom_quat[g]))
+                            for g in self._occl_geoms}
+        cam = scene.camera_id
+        bodies = [int(m.cam_bodyid[cam])] + [f[0] for f in self._site_frame + list(self._geom_frame.values()) if f is not None]
         self._chain = Chain(m, scene.qpos_default, scene.spec.nq, bodies)
         self.cam_frame = (int(m.cam_bodyid[cam]), m.cam_pos[cam], quat_mat(m.cam_quat[cam]))
-        self._geom_frame = {int(g): (int(m.geom_bodyid[g]), m.geom_pos[g], quat_mat(m.geom_quat[g])) for g in self._occl_geoms}
         self._occl_rays, self._vis_rays = Rays(m, self._occl_geoms), Rays(m, self._vis_geoms)
-        self._geom_body = np.asarray(m.geom_bodyid)
+        self._obstacle_geom = np.asarray(m.geom_bodyid) == scene.obstacle_body  # (ngeom,)
         self._observe = jax.jit(self._observe_batch)
-        self._features = jax.jit(jax.vmap(self._features_one))
-        self._jacobian = jax.jit(jax.vmap(jax.jacfwd(self._features_one)))
-        self._occlusion = jax.jit(jax.vmap(self._occlusion_one))
+        self._features = jax.jit(jax.vmap(self._features_one, in_axes=(None, 0)))
+        self._jacobian = jax.jit(jax.vmap(jax.jacfwd(self._features_one, argnums=1), in_axes=(None, 0)))
+        self._occlusion = jax.jit(jax.vmap(self._occlusion_one, in_axes=(None, 0)))
+        self.key = _structure_key(self)  # what the programs fold in as constants: equal keys, one Camera
+
+    @staticmethod
+    def params(scene: Scene) -> SceneParams:
+        """The scene's ``SceneParams`` (C MuJoCo at the default qpos; float32 device arrays)."""
+        m, d = scene.model, _cdata_at(scene)
+        occl, _ = _ray_sets(scene, d)
+        f32 = lambda a: jnp.asarray(np.asarray(a, np.float64), jnp.float32)  # noqa: E731
+        return SceneParams(site_xpos=f32(d.site_xpos[scene.site_ids]), geom_xpos=f32(d.geom_xpos[occl]),
+                           geom_xmat=f32(d.geom_xmat[occl].reshape(-1, 3, 3)), geom_size=f32(m.geom_size[occl]))
 
     # ---- kinematics and projection (one configuration) -------------------------------
 
@@ -83,12 +115,12 @@ class Camera:
             raise ValueError("q contains NaN or inf joint angles")
         return q
 
-    def camera_points(self, q: jax.Array):
+    def camera_points(self, params: SceneParams, q: jax.Array):
         """Body poses, the points in the world and camera frames (3 arrays (npts,) each), camera position (3 scalars)."""
         poses = self._chain(q)
         pos, rot = Chain.frame(poses, *self.cam_frame)
-        m = self.scene.model
-        sites = [Chain.frame(poses, m.site_bodyid[i], m.site_pos[i], np.eye(3))[0] for i in self._sites]
+        sites = [tuple(params.site_xpos[i, k] for k in range(3)) if f is None else Chain.frame(poses, *f)[0]
+                 for i, f in enumerate(self._site_frame)]
         world = tuple(jnp.stack([jnp.asarray(p[k], q.dtype) for p in sites]) for k in range(3))
         rel = tuple(w - c for w, c in zip(world, pos))
         p_cam = tuple(rel[0] * rot[0][k] + rel[1] * rot[1][k] + rel[2] * rot[2][k] for k in range(3))  # rotᵀ (p − pos)
@@ -105,36 +137,45 @@ class Camera:
         uv = jnp.stack([u, v], axis=-1)
         return jnp.where(front[:, None], uv, jnp.nan), front
 
-    def _features_one(self, q: jax.Array) -> jax.Array:
-        _, _, p_cam, _ = self.camera_points(q)
+    def _features_one(self, params: SceneParams, q: jax.Array) -> jax.Array:
+        _, _, p_cam, _ = self.camera_points(params, q)
         return self._project(p_cam)[0].reshape(-1)
 
-    def _rays(self, poses, world, cam_pos, visible_only: bool) -> tuple[jax.Array, jax.Array]:
+    def _geom_pose(self, params: SceneParams, poses, g: int) -> tuple:
+        """World pose (xpos, xmat) of ray geom ``g``: from the joints, or from ``params`` for a geom welded to the world."""
+        frame, r = self._geom_frame[g], self._row[g]
+        if frame is not None:
+            return Chain.frame(poses, *frame)
+        return tuple(params.geom_xpos[r, k] for k in range(3)), tuple(tuple(params.geom_xmat[r, i, k] for k in range(3)) for i in range(3))
+
+    def _rays(self, params: SceneParams, poses, world, cam_pos, visible_only: bool) -> tuple[jax.Array, jax.Array]:
         """Ray distance and hit geom from the camera to each point: (npts,), (npts,).
 
         With ``visible_only`` the geoms that can hide no point in front of the camera are left out:
         right for every point in front of it, which are the only ones that can be visible.
         """
         rays = self._vis_rays if visible_only else self._occl_rays
-        frames = [Chain.frame(poses, *self._geom_frame[int(g)]) for g in rays.geoms]
-        return rays(cam_pos, world, frames)
+        geoms = [int(g) for g in rays.geoms]
+        frames = [self._geom_pose(params, poses, g) for g in geoms]
+        sizes = [tuple(params.geom_size[self._row[g], k] for k in range(3)) for g in geoms]
+        return rays(cam_pos, world, frames, sizes)
 
-    def _occlusion_one(self, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def _occlusion_one(self, params: SceneParams, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Per-point 3D occlusion: (hidden (npts,), hidden by the obstacle body (npts,))."""
-        poses, world, _, pos = self.camera_points(q)
-        dist, geom = self._rays(poses, world, pos, visible_only=False)
+        poses, world, _, pos = self.camera_points(params, q)
+        dist, geom = self._rays(params, poses, world, pos, visible_only=False)
         hidden = (dist >= 0) & (dist < 1.0 - OCCLUSION_EPS)
-        by_obstacle = hidden & (jnp.asarray(self._geom_body)[jnp.maximum(geom, 0)] == self.scene.obstacle_body)
+        by_obstacle = hidden & jnp.asarray(self._obstacle_geom)[jnp.maximum(geom, 0)]
         return hidden, by_obstacle
 
     # ---- measurement model ------------------------------------------------------------
 
-    def _visible_one(self, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def _visible_one(self, params: SceneParams, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Noise-free pixels (npts,2) and visibility (npts,): in front, inside the image, unoccluded."""
-        poses, world, p_cam, pos = self.camera_points(q)
+        poses, world, p_cam, pos = self.camera_points(params, q)
         uv, front = self._project(p_cam)
         inside = jnp.all((uv >= 0) & (uv <= self._size), axis=-1)
-        dist, _ = self._rays(poses, world, pos, visible_only=True)
+        dist, _ = self._rays(params, poses, world, pos, visible_only=True)
         hidden = (dist >= 0) & (dist < 1.0 - OCCLUSION_EPS)
         return uv, front & inside & ~hidden
 
@@ -180,18 +221,22 @@ class Camera:
         y = jnp.where(visible[:, None], y, jnp.nan)
         return y.reshape(-1), pick, jnp.any(pick)
 
-    def _observe_batch(self, key: jax.Array, q: jax.Array, noise_px, outlier_ratio) -> Observation:
+    def _observe_batch(self, params: SceneParams, key: jax.Array, q: jax.Array, noise_px, outlier_ratio) -> Observation:
         keys = jax.random.split(key, q.shape[0])
         corrupt = functools.partial(self._corrupt_one, noise_px=noise_px, outlier_ratio=outlier_ratio)
         if q.shape[0] == 1:  # one configuration (the servo's call, batched outside by vmap): no inner batch of 1
-            uv, visible = self._visible_one(q[0])
+            uv, visible = self._visible_one(params, q[0])
             out = corrupt(keys[0], uv, visible)
             y, points, rows = (a[None] for a in out)
             visible = visible[None]
         else:
-            uv, visible = jax.vmap(self._visible_one)(q)
+            uv, visible = jax.vmap(self._visible_one, in_axes=(None, 0))(params, q)
             y, points, rows = jax.vmap(corrupt)(keys, uv, visible)
         return Observation(y=y, visible=visible, corrupted_points=points, corrupted=rows)
+
+    def readings(self, params: SceneParams, noise_px, outlier_ratio, key: jax.Array, q) -> jax.Array:
+        """The planning side's readings ``y`` (B, ny) of configurations q (B, nq): ``World.observer()``'s function."""
+        return _bucketed(lambda qq: self._observe(params, key, qq, noise_px, outlier_ratio).y, self._check(q))
 
 
 def _ray_sets(scene: Scene, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
@@ -242,8 +287,45 @@ def _ray_sets(scene: Scene, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(occl, np.int64), np.asarray(vis, np.int64)
 
 
+def _check_camera(scene: Scene) -> None:
+    if int(scene.model.cam_mode[scene.camera_id]) != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
+        raise ValueError(f"{scene.path!r}: camera 'eye' must be fixed to its body (mode 'fixed')")
+
+
+def _cdata_at(scene: Scene) -> mujoco.MjData:
+    """C-MuJoCo data at the scene's default qpos, kinematics and camera poses computed."""
+    d = mujoco.MjData(scene.model)
+    d.qpos[:] = scene.qpos_default
+    mujoco.mj_kinematics(scene.model, d)
+    mujoco.mj_camlight(scene.model, d)
+    return d
+
+
+def _plain(x):
+    """Nested Python values of x (arrays as lists, dicts as sorted items): an exact ``repr``."""
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, dict):
+        return sorted((k, _plain(v)) for k, v in x.items())
+    if isinstance(x, (tuple, list)):
+        return [_plain(v) for v in x]
+    return getattr(x, "__name__", x)
+
+
+def _structure_key(cam: Camera) -> str:
+    """Digest of everything a ``Camera``'s programs fold in as constants (the arm's kinematic chain and the poses of
+    the static bodies it hangs from, the camera's frame and intrinsics, which geoms the rays test, of what type and
+    on which body, the sites and geoms on moving bodies); not ``SceneParams``, which are arguments."""
+    ch = cam._chain
+    held = {ch.steps[b][0] for b in ch.moving} | {cam.cam_frame[0]}
+    parts = (cam.spec, cam._f, ch.nq, ch.moving, ch.steps, {b: ch.const[b] for b in held if b in ch.const}, cam.cam_frame,
+             cam._site_frame, cam._geom_frame, cam._occl_rays.items, cam._vis_rays.items, cam._obstacle_geom)
+    return hashlib.sha1(repr(_plain(parts)).encode()).hexdigest()
+
+
 _SCENE_KEYS: "weakref.WeakKeyDictionary[Scene, tuple]" = weakref.WeakKeyDictionary()
-_CAMERAS: dict = {}
+_CAMERAS: dict = {}   # structure key -> Camera
+_BY_SCENE: dict = {}  # scene key -> (Camera, SceneParams)
 
 
 def scene_key(scene: Scene) -> tuple:
@@ -263,11 +345,13 @@ def scene_key(scene: Scene) -> tuple:
     return key
 
 
-def _camera(scene: Scene) -> Camera:
+def camera_of(scene: Scene) -> tuple[Camera, SceneParams]:
+    """The scene's shared ``Camera`` (one per structure key) and its ``SceneParams``."""
     key = scene_key(scene)
-    if key not in _CAMERAS:
-        _CAMERAS[key] = Camera(scene)
-    return _CAMERAS[key]
+    if key not in _BY_SCENE:
+        cam = Camera(scene)
+        _BY_SCENE[key] = (_CAMERAS.setdefault(cam.key, cam), Camera.params(scene))
+    return _BY_SCENE[key]
 
 
 class World:
@@ -290,33 +374,32 @@ class World:
             raise ValueError(f"outlier_ratio must be in [0, 1], got {outlier_ratio}")
         self.scene, self.spec = scene, scene.spec
         self.noise_px, self.outlier_ratio = float(noise_px), float(outlier_ratio)
-        self.camera = _camera(scene)  # shared by every World of the scene
+        self.camera, self.params = camera_of(scene)  # the camera is shared by every World of the scene and its variants
 
     def observe(self, key: jax.Array, q: jax.Array) -> Observation:
         """Readings with grading labels for a batch ``q`` (B, nq); see ``Observation``."""
         cam = self.camera
-        return _bucketed(lambda qq: cam._observe(key, qq, self.noise_px, self.outlier_ratio), cam._check(q))
+        return _bucketed(lambda qq: cam._observe(self.params, key, qq, self.noise_px, self.outlier_ratio), cam._check(q))
 
     def features(self, q: jax.Array) -> jax.Array:
         """Noise-free projection of every point, no visibility masking, NaN behind: (B, ny)."""
-        return _bucketed(self.camera._features, self.camera._check(q))
+        return _bucketed(functools.partial(self.camera._features, self.params), self.camera._check(q))
 
     def jacobian(self, q: jax.Array) -> jax.Array:
         """True visual-motor Jacobian dy/dq by ``jax.jacfwd``: (B, ny, nq)."""
-        return _bucketed(self.camera._jacobian, self.camera._check(q))
+        return _bucketed(functools.partial(self.camera._jacobian, self.params), self.camera._check(q))
 
     def occlusion(self, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         """True 3D occlusion by ray casting: (hidden (B, npts), hidden by the obstacle (B, npts))."""
-        return _bucketed(self.camera._occlusion, self.camera._check(q))
+        return _bucketed(functools.partial(self.camera._occlusion, self.params), self.camera._check(q))
 
-    def observer(self) -> Observer:
-        """The planning side's camera: ``(key, q (B, nq)) -> y (B, ny)``, readings only."""
-        cam, noise_px, outlier_ratio = self.camera, self.noise_px, self.outlier_ratio
+    def observer(self) -> jax.tree_util.Partial:
+        """The planning side's camera: ``(key, q (B, nq)) -> y (B, ny)``, readings only.
 
-        def observer(key: jax.Array, q: jax.Array) -> jax.Array:
-            return _bucketed(lambda qq: cam._observe(key, qq, noise_px, outlier_ratio).y, cam._check(q))
-
-        return observer
+        A pytree (``jax.tree_util.Partial`` of ``Camera.readings``) whose leaves are the scene's numbers, the noise
+        and the outlier ratio: traced arguments of any compiled program it is passed to (the plan, the servo), so
+        one compilation serves every world of the scene and of its variants."""
+        return jax.tree_util.Partial(self.camera.readings, self.params, jnp.float32(self.noise_px), jnp.float32(self.outlier_ratio))
 
     def camera_observer(self, tracker=None):
         """A camera that sees pixels: ``(key, q (B, nq)) -> y (B, ny)`` from images rendered by MuJoCo and a

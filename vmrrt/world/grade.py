@@ -21,7 +21,6 @@ import numpy as np
 from vmrrt.model_free.geometry import border_distance, signed_distance
 from vmrrt.model_free.compile_clock import TRACES
 from vmrrt.model_free.servo import Stop
-from vmrrt.world.camera import scene_key
 
 SUCCESS_PX = 2.0  # largest per-point true final error of a success, px
 CHUNK = 4096  # configurations per ground-truth call: one compilation per world, whatever B and T
@@ -96,24 +95,26 @@ _TRUTH: dict = {}
 
 
 def _truth_fn(world):
-    """One program per scene (``scene_key``): true features (N, ny), hidden points (N, npts), occlusion margin (N,)."""
-    key = scene_key(world.scene)
-    if key not in _TRUTH:
-        _TRUTH[key] = _make_truth_fn(world)
-    return _TRUTH[key]
+    """True features (N, ny), hidden points (N, npts), occlusion margin (N,) of ``q`` (N, nq): one program per camera
+    (every scene of one arm and camera; the scene's numbers are an argument)."""
+    cam, params = world.camera, world.params
+    if cam not in _TRUTH:
+        _TRUTH[cam] = _make_truth_fn(cam)
+    program = _TRUTH[cam]
+    return lambda q: program(params, q)
 
 
-def _make_truth_fn(world):
-    nt, nob = world.spec.ntarget, world.spec.nobstacle
+def _make_truth_fn(cam):
+    nt, nob = cam.spec.ntarget, cam.spec.nobstacle
 
     def margin(y):
         p = y.reshape(-1, 2)
         return signed_distance(p[:nt], p[nt:]) if nob else jnp.asarray(jnp.inf, y.dtype)
 
-    def truth(q):
+    def truth(params, q):
         TRACES["truth"] += 1
-        y = world.features(q)
-        return y, world.occlusion(q)[0], jax.vmap(margin)(y)
+        y = cam._features(params, q)
+        return y, cam._occlusion(params, q)[0], jax.vmap(margin)(y)
 
     return jax.jit(truth)
 

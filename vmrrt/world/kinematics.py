@@ -246,6 +246,9 @@ def ray_geoms(model: mujoco.MjModel, geomgroup) -> np.ndarray:
 class Rays:
     """Rays from one origin to n points against a static list of geoms (``mjx.ray`` for that list).
 
+    The geoms' types are static; their sizes and poses are arguments, so scenes that differ only in
+    where their geoms are and how big share one compiled program.
+
     Args:
       model: compiled C model
       geoms: geom ids in ``mjx.ray``'s order (``ray_geoms``): ties go to the first
@@ -253,20 +256,21 @@ class Rays:
 
     def __init__(self, model: mujoco.MjModel, geoms):
         self.geoms = np.asarray(geoms, np.int64)
-        self.items = [(int(g), _INTERSECT[int(model.geom_type[g])], _const(model.geom_size[g])) for g in self.geoms]
+        self.items = [(int(g), _INTERSECT[int(model.geom_type[g])]) for g in self.geoms]
 
-    def __call__(self, origin, points, frames):
+    def __call__(self, origin, points, frames, sizes):
         """Distance along ``points − origin`` (1 = at the point; −1 no hit) and geom id hit (−1): (n,), (n,).
 
         Args:
           origin: ray origin, 3 scalars
           points: ray ends, 3 arrays (x, y, z) of shape (n,)
           frames: world pose (xpos, xmat) of each geom of ``self.geoms``
+          sizes:  ``geom_size`` of each geom of ``self.geoms``, 3 scalars each
         """
         vec = tuple(p - o for p, o in zip(points, origin))
         best = jnp.full_like(points[0], jnp.inf)
         gid = jnp.full(points[0].shape, -1, jnp.int32)
-        for (g, fn, size), (x, R) in zip(self.items, frames):
+        for (g, fn), (x, R), size in zip(self.items, frames, sizes):
             pnt = _mtv(R, tuple(_add(o, -c) if not _zero(c) else o for o, c in zip(origin, x)))
             d = fn(size, pnt, _mtv(R, vec))
             closer = d < best  # strict: the first of equal distances wins, as argmin does

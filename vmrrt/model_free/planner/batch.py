@@ -25,11 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from vmrrt.model_free.compile_clock import TRACES, compile_seconds
-from vmrrt.model_free.planner.loop import as_pytree, compiled_settings, plan_step
+from vmrrt.model_free.planner.loop import compiled_settings, plan_step
 from vmrrt.model_free.planner.proposals import param_vector
 from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.state import PlannerState, Status
-from vmrrt.types import Spec
+from vmrrt.types import Spec, as_pytree
 
 CPU_SLOTS, ACCELERATOR_SLOTS = 8, 1024
 REFILL = 64  # finished slots written out and refilled per round at most (more wait a round)

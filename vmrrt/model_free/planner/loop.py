@@ -28,7 +28,7 @@ from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.state import GOAL_ROW, N_REASONS, START_ROW, PlannerState, Stat, Status
 from vmrrt.model_free.teach import consensus
 from vmrrt.model_free.validity import check_points
-from vmrrt.types import Reason, Spec
+from vmrrt.types import Reason, Spec, as_pytree
 
 PATH_SLOTS = 256  # waypoints of a connected path at most (a longer one ends the plan: Status.PATH_TOO_LONG)
 FREE_CHUNK = 256  # memory rows per check_points call when the prefill's free rows are marked
@@ -216,12 +216,6 @@ def compiled_settings(st: PlannerSettings) -> PlannerSettings:
     return PlannerSettings(**{n: getattr(st, n) for n in ROUND_FIELDS})
 
 
-def as_pytree(observer) -> jax.tree_util.Partial:
-    """The observer as a pytree (``jax.tree_util.Partial``): its bound arrays (e.g. a world's noise and outlier
-    ratio) are traced arguments of the compiled plan, its function the compilation's key."""
-    return observer if isinstance(observer, jax.tree_util.Partial) else jax.tree_util.Partial(observer)
-
-
 def plan_step(spec: Spec, st: PlannerSettings):
     """``step(state, pvec, observer) -> state``: one round, then its exploration through the observer."""
     round_, absorb = make_round(spec, st), make_absorb(spec, st)
@@ -305,5 +299,5 @@ def run(observer, spec: Spec, state: PlannerState, st: PlannerSettings, mode: st
     return state, times
 
 
-__all__ = ["initial_state", "initial_states", "run", "traceable", "validate_inputs", "compiled_settings", "as_pytree", "plan_step", "jit_plan",
+__all__ = ["initial_state", "initial_states", "run", "traceable", "validate_inputs", "compiled_settings", "plan_step", "jit_plan",
            "jit_round", "jit_absorb", "PATH_SLOTS", "ROUND_FIELDS"]
