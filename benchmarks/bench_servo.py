@@ -41,16 +41,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _time_compiled(f, args, repeats: int) -> tuple[float, float]:
-    """(median seconds per call, compile seconds) of the jitted ``f`` on ``args``, compiled ahead of time."""
-    t0 = time.perf_counter()
-    compiled = f.lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), compile_s
+    """(median seconds per call, compile seconds: the first call's time less the median) of ``f`` on ``args``."""
+    t, first = _time(lambda: f(*args), repeats)
+    return t, first - t
 
 
 def _time(fn, repeats: int) -> tuple[float, float]:

@@ -1,5 +1,7 @@
 """Cold start: wall time from a fresh process to its first flagship plan (``vmrrt plan``), with an empty
-persistent compilation cache and then a second process on the cache the first one filled.
+persistent compilation cache, then a second process on the cache the first one filled, then a third that plans
+a generated variant (``vmrrt.world.scenegen``, seed 0) on that cache: the variant's programs are the flagship's
+(its scene numbers are arguments), so it too should compile nothing.
 
   python benchmarks/cold_start.py                       # flagship, seed 0 -> results/cold_start_<device>.json
   python benchmarks/cold_start.py --scene-only --out /tmp/cs.json   # tiny: load and check a scene
@@ -22,6 +24,8 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import results_io  # noqa: E402
+
+sys.path.insert(0, results_io.ROOT)
 
 ROOT = results_io.ROOT
 FLAGSHIP = os.path.join("scenes", "wam_occlusion.xml")
@@ -47,9 +51,15 @@ def measure(scene_only: bool = False, scene: str = FLAGSHIP, seed: int = 0) -> t
         cache = os.path.join(tmp, "cache")
         env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
         env.update({"VMRRT_CACHE_DIR": cache, "PYTHONPATH": ROOT + os.pathsep + env.get("PYTHONPATH", "")})
-        for n, name in enumerate(("fresh process, empty cache", "second process, persistent cache")):
+        runs = [("fresh process, empty cache", scene), ("second process, persistent cache", scene)]
+        if not scene_only:
+            from vmrrt.world import scenegen
+
+            variant, _ = scenegen.generate(0, os.path.join(tmp, "variants"))
+            runs.append(("third process, a generated variant, persistent cache", variant.path))
+        for n, (name, path) in enumerate(runs):
             plan_json = os.path.join(tmp, f"plan{n}.json")
-            argv = ["scene", scene] if scene_only else ["plan", scene, "--seed", str(seed), "--json", plan_json]
+            argv = ["scene", path] if scene_only else ["plan", path, "--seed", str(seed), "--json", plan_json]
             t0 = time.perf_counter()
             out = subprocess.run([sys.executable, "-c", _CHILD, *argv], cwd=ROOT, env=env, capture_output=True,
                                  text=True)

@@ -15,7 +15,8 @@ Benchmarks (one result file each, ``benchmarks/results/<name>_<device>.json``):
   servo       servo steps through the observer, 1e4 rollouts of T = 300 steps (flagship, 20 % outliers)
   planner     flagship plans at 20 % outliers after compilation (plan time, rounds); smoke: one plan
               at the smallest settings (LS, 3 rounds, no shortcut or smoothing), solved or not
-  cold_start  ``vmrrt plan`` in a fresh process with an empty persistent cache, then a second one
+  cold_start  ``vmrrt plan`` in a fresh process with an empty persistent cache, then a second one and a third
+              on a generated variant
               (``benchmarks/cold_start.py``; smoke: ``vmrrt scene``)
 
 Timings are after compilation, the least disturbed (minimum) of ``repeats`` calls (the machine is
