@@ -40,6 +40,7 @@ PANELS = {  # panel: (y label, log scale)
     "jacobian": ("Jacobian error (median, IQR)", True),
     "success": ("plan success (95 % Wilson)", False),
     "execution": ("execution success (95 % Wilson)", False),
+    "reached": ("goal reached, of all trials (95 % Wilson)", False),
     "clean": ("GT-clean solved paths (95 % Wilson)", False),
     "time": ("plan time, s (median, IQR)", True),
     "time_all": ("plan time, s, every trial (median)", True),
@@ -50,7 +51,7 @@ FIGURES = {  # sweep name: (x parameter, panels)
     "noise": ("noise_px", ("jacobian", "success", "execution", "margin", "time")),
     "margin": ("margin_px", ("success", "execution", "clean", "margin", "time")),
     "ompl": ("outlier_ratio", ("success", "clean", "time", "time_all")),
-    "direct_vs_planned": ("experiment", ("execution",)),
+    "direct_vs_planned": ("experiment", ("reached", "margin")),
     "ompl_single": ("outlier_ratio", ("success", "time")),
 }
 # a sweep whose figure also draws the planners of another database, renamed: ompl.toml's vmrrt plans in
@@ -72,6 +73,8 @@ def _point(stat: dict, panel: str) -> tuple[float, float, float]:
         return stat["success"], stat["success_lo"], stat["success_hi"]
     if panel == "execution":
         return stat["execution_success"], stat["execution_lo"], stat["execution_hi"]
+    if panel == "reached":  # executions that reached the goal over every trial: an unsolved plan is a failure
+        return RATE(round(stat["execution_success"] * stat["executed"]) if stat["executed"] else 0, stat["trials"])
     if panel == "clean":  # solved paths that pass the ground-truth re-check
         return RATE(round(stat["correct"] * stat["solved"]) if stat["solved"] else 0, stat["solved"])
     raise ValueError(panel)
@@ -94,7 +97,10 @@ def draw(name: str, db: str, stats: list[dict], out: str, also: str | None = Non
     params = _params(stats)
     if x is None or (x != "experiment" and x not in params):
         x = next((p for p in params if len({s[p] for s in stats}) > 1), "experiment")
-    fig, axes = plt.subplots(1, len(panels), figsize=(max(3.6 * len(panels), 8.0), 3.4), squeeze=False)
+    wide = x == "experiment"  # bars per scene: one panel a row
+    fig, axes = plt.subplots(len(panels) if wide else 1, 1 if wide else len(panels),
+                             figsize=(10.0, 3.0 * len(panels)) if wide else (max(3.6 * len(panels), 8.0), 3.4), squeeze=False)
+    axes = axes.T if wide else axes
     planners = list(dict.fromkeys(s["planner"] for s in stats))
     if x == "experiment":  # bars per scene
         scenes = list(dict.fromkeys(s["experiment"] for s in stats))
@@ -107,7 +113,11 @@ def draw(name: str, db: str, stats: list[dict], out: str, also: str | None = Non
                 ax.bar(np.arange(len(scenes)) + i * w, v[:, 0], w, label=p,
                        yerr=[v[:, 0] - v[:, 1], v[:, 2] - v[:, 0]], capsize=2)
             ax.set_xticks(np.arange(len(scenes)) + w * (len(planners) - 1) / 2, scenes, rotation=90, fontsize=6)
-            ax.set(ylabel=PANELS[panel][0], ylim=(-0.05, 1.05))
+            ax.set(ylabel=PANELS[panel][0])
+            if panel == "margin":
+                ax.axhline(0.0, color="k", lw=0.8)
+            else:
+                ax.set_ylim(-0.05, 1.05)
     else:
         for ax, panel in zip(axes[0], panels):
             for p in planners:
