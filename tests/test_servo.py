@@ -187,7 +187,15 @@ def test_vmap_equals_single_rollouts(free, free_direct, short_fn):
         np.testing.assert_array_equal(np.asarray(one.trace.trusted[0]), free_direct.trajectories.trusted[i, :T_SHORT])
 
 
+def _warm_free_direct(seed: int = 99):
+    """One direct run on the free scene: its programs compiled in this test (the mapping guard of
+    ``tests/conftest.py`` may have dropped the fixture's before it)."""
+    return run(_path("wam_free"), seed=seed, rollouts=len(SEEDS), noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True,
+               horizon=T_LONG)
+
+
 def test_no_recompilation_across_calls_of_one_shape(free_direct):
+    _warm_free_direct()
     before = TRACES["rollout"]
     for seed in (100, 200):
         run(_path("wam_free"), seed=seed, rollouts=len(SEEDS), noise_px=NOISE, outlier_ratio=OUTLIERS, direct=True,
@@ -197,6 +205,7 @@ def test_no_recompilation_across_calls_of_one_shape(free_direct):
 
 def test_run_on_a_scene_loaded_again_does_not_recompile(free_direct):
     """Compiled rollouts, baseline inputs and grading are keyed on the scene's content, not the Scene object."""
+    _warm_free_direct()
     before = collections.Counter(TRACES)
     scene = load_scene(_path("wam_free"))  # a second Scene object of the same file
     assert world_for(scene, NOISE, OUTLIERS) is world_for(_path("wam_free"), NOISE, OUTLIERS)
