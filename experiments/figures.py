@@ -54,9 +54,9 @@ FIGURES = {  # sweep name: (x parameter, panels)
     "direct_vs_planned": ("experiment", ("reached", "margin")),
     "ompl_single": ("outlier_ratio", ("success", "time")),
 }
-# a sweep whose figure also draws the planners of another database, renamed: ompl.toml's vmrrt plans in
-# batched calls of 8, ompl_single.toml the same problems one plan a call
-COMPANIONS = {"ompl": ("ompl_single", "one plan a call")}
+# a sweep whose figure also draws the planners of another database, renamed: ompl_single.toml is ompl.toml's
+# vmrrt side run alone, one plan a call
+COMPANIONS = {"ompl": ("ompl_single", "run alone")}
 
 
 def _point(stat: dict, panel: str) -> tuple[float, float, float]:

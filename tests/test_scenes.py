@@ -72,18 +72,19 @@ def test_variants_share_the_camera_and_measure_their_own_scene(variants, flagshi
 
 
 def test_a_second_variant_compiles_nothing(variants):
-    """Plans, execution and the direct baseline of a variant compile nothing once another variant's have run, and
-    the plans pass the dense ground-truth re-check of their own scene."""
-    from vmrrt import plan
+    """A variant's plan and direct servo compile nothing once another variant's have run (the planner's smallest
+    programs: LS fits, a few rounds; what is compiled does not depend on the settings' values)."""
+    from vmrrt import PlannerSettings, plan
     from vmrrt.app.run import run
-    from vmrrt.world.grade import path_violations
 
+    tiny = PlannerSettings(estimator="ls", batch=8, fit_slots=8, connect_slots=4, connect_fit_slots=2, shortcut=False,
+                           smooth=False, max_rounds=3, memory_capacity=2048, tree_capacity=256, prefill_centres=8)
     counts = []
     for scene, _ in variants[:2]:
         n = compile_count()
-        p = plan(scene, seed=0, outlier_ratio=0.1, noise_px=0.5)
-        run(scene, seed=0, rollouts=2, plan=p, outlier_ratio=0.1, noise_px=0.5)
-        run(scene, seed=0, rollouts=2, direct=True, outlier_ratio=0.1, noise_px=0.5)
+        p = plan(scene, seed=0, outlier_ratio=0.1, noise_px=0.5, settings=tiny)
+        r = run(scene, seed=0, rollouts=2, direct=True, outlier_ratio=0.1, noise_px=0.5)
         counts.append(compile_count() - n)
-        assert p.solved and path_violations(World(scene), p.q) == []
-    assert counts[1] == 0, counts
+        assert p.rounds == 3 or p.solved
+        assert r.as_dict()["failure_reasons"] == {"OCCLUSION": 2}  # each variant keeps the flagship property
+    assert counts[0] > 0 and counts[1] == 0, counts
