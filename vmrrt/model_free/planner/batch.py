@@ -1,7 +1,8 @@
 """Many plans in one compiled loop: the round ``vmap``-ed over plan slots, finished slots refilled.
 
 ``S`` slots (a power of two, at most ``max_slots``: by default ``CPU_SLOTS`` on a CPU, where more
-slots only queue on its cores, and ``ACCELERATOR_SLOTS`` elsewhere) hold one plan each. One compiled call runs
+slots only queue on its cores and turn the round's branches into selects, and ``ACCELERATOR_SLOTS``
+elsewhere) hold one plan each; one slot runs without ``vmap``, so its branches stay branches. One compiled call runs
 rounds of every running slot (a finished slot keeps its state) until every problem has finished:
 the problems' initial states wait in one device buffer, and after a round the finished slots write
 their final states into their problems' rows of it and take the next waiting problems (as batched
@@ -11,7 +12,7 @@ local devices (a 1-D mesh) when there are several and they divide ``S``: under `
 device loops over its own ``S / devices`` slots, the program that one device (a mesh of one) runs
 with that many slots.
 
-Shapes: ``S`` slots, ``N`` problem rows (a multiple of ``S``); every ``PlannerState`` leaf gets a leading
+Shapes: ``S`` slots, ``N`` problem rows (a power of two, a multiple of ``S``); every ``PlannerState`` leaf gets a leading
 slot or row axis.
 """
 
@@ -31,7 +32,7 @@ from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.state import PlannerState, Status
 from vmrrt.types import Spec, as_pytree
 
-CPU_SLOTS, ACCELERATOR_SLOTS = 8, 1024
+CPU_SLOTS, ACCELERATOR_SLOTS = 1, 1024  # CPU: 8 flagship seeds at 20 % took 0.90 s a plan in 1 slot, 1.48 s in 8
 REFILL = 64  # finished slots written out and refilled per round at most (more wait a round)
 AXIS = "plans"  # the mesh axis of the slots
 
@@ -81,7 +82,10 @@ def _loop(spec: Spec, st: PlannerSettings, slots: PlannerState, pid, buf: Planne
 
     def body(c):
         slots, pid, nxt, buf = c
-        slots = jax.vmap(step)(slots)
+        if S == 1:  # one slot: no vmap, so that the round's branches stay branches (vmap makes a select of each)
+            slots = jax.tree.map(lambda a: a[None], step(jax.tree.map(lambda a: a[0], slots)))
+        else:
+            slots = jax.vmap(step)(slots)
         c = (slots, pid, nxt, buf)
         return jax.lax.cond(jnp.any((slots.status != Status.RUNNING) & (pid >= 0)), swap, lambda c: c, c)
 
@@ -138,7 +142,9 @@ def run_batch(observer, spec: Spec, states: PlannerState, st: PlannerSettings, m
     t0 = time.perf_counter()
     mesh = _mesh(S, shard)
     D = mesh.size
-    rows = -(-n // S) * S  # a multiple of the slots (and of the devices): padding rows are finished already
+    # a power of two at or above n and the slots (so a multiple of the slots and of the devices): the number of
+    # problems within a bucket compiles nothing new; padding rows are finished already
+    rows = max(S, 1 << (n - 1).bit_length())
     # device d plans rows d, d + D, ...: interleaved, so that the padding spreads over the devices
     order = np.array([i for d in range(D) for i in range(d, rows, D)])
     buf = take_rows(states, np.where(order < n, order, 0))
