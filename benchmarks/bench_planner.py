@@ -177,7 +177,7 @@ def _plans(job, seeds, on_row=None) -> tuple[float, float, list[dict]]:
                                max_slots=batch)
 
     t = time.perf_counter()
-    cold = many([10_000 + i for i in range(min(batch, len(seeds)))])[0] if batch else one(10_000)
+    cold = many([10_000 + i for i in range(min(4 * batch, len(seeds)))])[0] if batch else one(10_000)  # a group's shape
     cold_s = time.perf_counter() - t
     rows, seeds = [], list(seeds)
     groups = [seeds[i:i + 4 * batch] for i in range(0, len(seeds), 4 * batch)] if batch else [[s] for s in seeds]
