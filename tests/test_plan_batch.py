@@ -35,8 +35,10 @@ def test_slot_count_buckets():
 
 
 def test_plan_batch_plans_each_seed_against_ground_truth_and_repeats_itself():
+    """In 4 vmapped slots (finished ones refilled; a CPU's default is one slot without vmap, which the
+    statistical tests' batches cover)."""
     scene = vmrrt.load_scene(FLAGSHIP)
-    plans = vmrrt.plan_batch(scene, seeds=range(8), outlier_ratio=0.2, noise_px=0.5, settings=ST)
+    plans = vmrrt.plan_batch(scene, seeds=range(8), outlier_ratio=0.2, noise_px=0.5, settings=ST, max_slots=4)
     assert [p.seed for p in plans] == list(range(8)) and all(p.mode == "device" for p in plans)
     assert sum(p.solved for p in plans) >= 7, [p.failure_reason for p in plans]
     grader = vmrrt.World(scene)
@@ -45,7 +47,7 @@ def test_plan_batch_plans_each_seed_against_ground_truth_and_repeats_itself():
             assert path_violations(grader, p.q, 20) == [], p.seed
         assert p.batch_time_s > 0 and p.plan_time_s == pytest.approx(p.batch_time_s / 8)
         assert p.outlier_q.shape == (p.outliers_detected, 4) and p.outliers_detected > 0  # 20 % outliers: some labelled
-    again = vmrrt.plan_batch(scene, seeds=range(8), outlier_ratio=0.2, noise_px=0.5, settings=ST)
+    again = vmrrt.plan_batch(scene, seeds=range(8), outlier_ratio=0.2, noise_px=0.5, settings=ST, max_slots=4)
     for a, b in zip(plans, again):
         _same(a, b)
     # a seed planned alone in a batch of one: its rounds are its own, not the batch's
@@ -53,7 +55,8 @@ def test_plan_batch_plans_each_seed_against_ground_truth_and_repeats_itself():
     # the outlier ratio, the noise, the seeds and the number of problems within a bucket are values:
     # nothing compiles again
     traces, n_compiled = dict(TRACES), compile_count()
-    vmrrt.plan_batch(scene, seeds=range(10, 17), outlier_ratio=0.3, noise_px=0.7, settings=ST.replace(max_rounds=3))
+    vmrrt.plan_batch(scene, seeds=range(10, 17), outlier_ratio=0.3, noise_px=0.7, settings=ST.replace(max_rounds=3),
+                     max_slots=4)
     assert dict(TRACES) == traces and compile_count() == n_compiled
 
 

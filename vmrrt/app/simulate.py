@@ -90,7 +90,8 @@ def plan(scene, *, seed: int = 0, outlier_ratio: float = 0.0, noise_px: float = 
 
 
 def plan_batch(scene, *, seeds, outlier_ratio: float = 0.0, noise_px: float = 0.0, estimator: str | None = None,
-               margin_px: float | None = None, settings: PlannerSettings | None = None) -> list[Plan]:
+               margin_px: float | None = None, settings: PlannerSettings | None = None,
+               max_slots: int | None = None) -> list[Plan]:
     """``plan`` for many seeds in one batch (``vmrrt.plan_batch_with``): one ``Plan`` per seed, in order.
 
     Each seed is taught, explored and planned as ``plan`` does it, with two differences. The batch shares one
@@ -100,7 +101,7 @@ def plan_batch(scene, *, seeds, outlier_ratio: float = 0.0, noise_px: float = 0.
     other trees and finds another valid path (16 flagship seeds at 20 % outliers: the same 16 solved with 8
     slots and with 2, with other round counts). The same batch (problems, settings, slots, device) repeats
     itself bit for bit. Timing fields: ``plan_time_s`` the batch's wall time over its plans, ``batch_time_s``
-    the whole.
+    the whole. ``max_slots``: plans in flight at once (None: ``batch.default_slots()``, one on a CPU).
     """
     sc = resolve_scene(scene)
     st = _settings(settings, estimator, None)
@@ -112,7 +113,8 @@ def plan_batch(scene, *, seeds, outlier_ratio: float = 0.0, noise_px: float = 0.
     sigmas = np.array([measured_noise(p) for p in problems])
     sigma = float(np.median(sigmas[np.isfinite(sigmas)])) if np.isfinite(sigmas).any() else float("nan")
     st = _with_margin(st, margin_px, sigma)
-    return [_noted(p, s) for p, s in zip(plan_batch_with(observer, sc.spec, problems, settings=st), sigmas)]
+    return [_noted(p, s) for p, s in zip(plan_batch_with(observer, sc.spec, problems, settings=st, max_slots=max_slots),
+                                                   sigmas)]
 
 
 __all__ = ["plan", "plan_batch", "plan_problem"]

@@ -32,7 +32,7 @@ from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.state import PlannerState, Status
 from vmrrt.types import Spec, as_pytree
 
-CPU_SLOTS, ACCELERATOR_SLOTS = 1, 1024  # CPU: 8 flagship seeds at 20 % took 0.90 s a plan in 1 slot, 1.48 s in 8
+CPU_SLOTS, ACCELERATOR_SLOTS = 1, 1024  # CPU, flagship at 20 %: 1.00 and 0.99 plans/s in 1 and 8 slots (16 seeds)
 REFILL = 64  # finished slots written out and refilled per round at most (more wait a round)
 AXIS = "plans"  # the mesh axis of the slots
 
