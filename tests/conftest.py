@@ -32,8 +32,8 @@ BLOCKED = os.path.join(SCENES, "wam_blocked.xml")
 # module fixtures and compiled programs are made once), and files that share the session's flagship plans
 # form one group. Longest groups first, so that the two workers end together.
 SHARED_GROUPS = {"test_planner_stats.py": "flagship_plans", "test_servo_run.py": "flagship_plans"}
-LONGEST = ("test_rendered.py", "flagship_plans", "test_planner.py", "test_plan_batch.py", "test_planner_modes.py",
-           "test_cli.py", "test_sweep_run.py", "test_bench_smoke.py")  # minutes each on 2 cores (make test's --durations)
+LONGEST = ("flagship_plans", "test_planner.py", "test_plan_batch.py", "test_planner_modes.py", "test_cli.py",
+           "test_sweep_run.py", "test_bench_smoke.py", "test_rendered.py")  # minutes each on 2 cores (make test's --durations)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -471,3 +471,17 @@ def test_an_obstacle_reading_no_neighbourhood_fit_holds_leaves_the_node():
     # a target point the fit cannot hold stays (vouched removes obstacle points only)
     not_ok = np.array([False] + [True] * 7)
     np.testing.assert_array_equal(np.asarray(vouched(spec, jnp.asarray(bad5)[None], jnp.asarray(not_ok)[None]))[0], bad5)
+
+
+def test_a_measurement_budget_below_the_definition_is_refused_before_the_prefill():
+    calls = []
+
+    def counting(key, q):
+        calls.append(q.shape[0])
+        return pinhole_observer(key, q)
+
+    start, goal = np.array([-0.6, -0.3, 0.0, -0.4], np.float32), np.array([0.6, 0.4, 0.3, 0.5], np.float32)
+    st = PlannerSettings(prefill_centres=24, max_measurements=100)
+    with pytest.raises(ValueError, match=r"prefill 216\), more than settings.max_measurements=100"):
+        define(jax.random.key(0), counting, PIN_SPEC, start, goal, st)
+    assert len(calls) == 1, calls  # teaching only: no prefill reading was taken

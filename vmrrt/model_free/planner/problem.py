@@ -103,8 +103,9 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
            settings: PlannerSettings | None = None) -> Problem:
     """Teaches start and goal by showing and pre-fills a memory by exploration through ``observer``.
 
-    Raises ValueError when a keyframe has a shape other than (nq,), is not finite, or when the
-    camera does not see every target point at the start or the goal.
+    Raises ValueError when a keyframe has a shape other than (nq,), is not finite, when the
+    camera does not see every target point at the start or the goal, or when teaching and the
+    prefill would take more readings than ``settings.max_measurements`` (checked before the prefill).
     """
     st = settings or PlannerSettings()
     for name, q in (("start_q", start_q), ("goal_q", goal_q)):
@@ -127,6 +128,10 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
     extra = 0
     if more > st.teach_readings:
         med, extra = teach_refined(jax.random.fold_in(k_teach, 1), observer, ends, med, sigma, more, batch)
+    keep = st.prefill_centres * (2 * spec.nq + 1)
+    if len(ty) + extra + keep > st.max_measurements:
+        raise ValueError(f"the problem's definition takes {len(ty) + extra + keep} readings (teaching {len(ty) + extra}, "
+                         f"the prefill {keep}), more than settings.max_measurements={st.max_measurements}")
     centres = prefill_centres(k_centres, start_q, goal_q, st.prefill_centres, st.prefill_spread, spec.limits)
     E = st.explore_per_round
     pad = -len(centres) % E
@@ -136,7 +141,6 @@ def define(key: jax.Array, observer: Observer, spec: Spec, start_q, goal_q,
         eq, ey = measure_motions(kj, observer, centres[j * E:(j + 1) * E], st.explore_delta, spec.limits)
         eqs.append(eq)
         eys.append(ey)
-    keep = st.prefill_centres * (2 * spec.nq + 1)
     eq, ey = np.concatenate(eqs)[:keep], np.concatenate(eys)[:keep]
     n = len(ty) + len(ey)
     if n > st.memory_capacity:
