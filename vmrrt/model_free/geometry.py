@@ -131,7 +131,9 @@ def signed_distance(
     big = jnp.inf
 
     def extent(axes):  # min/max of the projections of a and b on each axis, (k,) each
-        pa, pb = axes @ a.T, axes @ b.T
+        # elementwise products, not a dot: a (k, 2) x (2, n) product per example is a slow batched dot on a CPU
+        pa = axes[:, :1] * a[None, :, 0] + axes[:, 1:] * a[None, :, 1]
+        pb = axes[:, :1] * b[None, :, 0] + axes[:, 1:] * b[None, :, 1]
         return (jnp.min(jnp.where(am, pa, big), 1), jnp.max(jnp.where(am, pa, -big), 1),
                 jnp.min(jnp.where(bm, pb, big), 1), jnp.max(jnp.where(bm, pb, -big), 1))
 

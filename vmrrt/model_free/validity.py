@@ -234,9 +234,10 @@ def edge_points(q_a, y_a, J_a, q_b, y_b, J_b, L: int):
     """
     t = jnp.linspace(0.0, 1.0, L, dtype=q_a.dtype)
     q_t = q_a + t[:, None] * (q_b - q_a)
-    y_t = y_a + (q_t - q_a) @ J_a.T
+    move = lambda J, dq: jnp.sum(J[None] * dq[:, None, :], -1)  # noqa: E731 - (L, ny): elementwise, not a batched dot
+    y_t = y_a + move(J_a, q_t - q_a)
     if y_b is not None:
-        y_end = y_b + (q_t - q_b) @ (J_a if J_b is None else J_b).T
+        y_end = y_b + move(J_a if J_b is None else J_b, q_t - q_b)
         y_t = (1.0 - t[:, None]) * y_t + t[:, None] * y_end
     if J_b is None:
         J_t = jnp.broadcast_to(J_a, (L,) + J_a.shape)
