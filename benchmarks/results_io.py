@@ -22,7 +22,12 @@ RESULTS = os.path.join(ROOT, "benchmarks", "results")
 
 
 def git_state() -> tuple[str | None, bool | None]:
-    """(short commit of this checkout's HEAD, uncommitted changes to tracked files); (None, None) outside git."""
+    """(short commit of this checkout's HEAD, uncommitted changes to tracked files); (None, None) outside git.
+
+    ``VMRRT_COMMIT`` names the commit of a copy whose ``.git`` is absent or stale (a remote machine's): it wins,
+    with the dirty flag None (unknown)."""
+    if os.environ.get("VMRRT_COMMIT"):
+        return os.environ["VMRRT_COMMIT"], None
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True)
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,

@@ -34,6 +34,19 @@ def test_slot_count_buckets():
         slot_count(0)
 
 
+def test_narrowing_keeps_every_held_slot_in_order():
+    import jax.numpy as jnp
+
+    from vmrrt.model_free.planner.batch import _narrowed, narrow_width
+    assert [narrow_width(S) for S in (1, 2, 4, 32, 64, 1024)] == [1, 1, 1, 1, 2, 32]
+    slots = {"q": jnp.arange(8.0)[:, None] * jnp.ones((8, 3)), "n": jnp.arange(8)}
+    pid = jnp.array([-1, 5, -1, -1, 2, -1, 7, -1], jnp.int32)
+    narrow, npid = _narrowed(slots, pid, 4)
+    assert npid.tolist() == [5, 2, 7, -1]  # the held slots first, in slot order; -1: an empty slot
+    assert narrow["n"][:3].tolist() == [1, 4, 6] and narrow["q"].shape == (4, 3)
+    assert _narrowed(slots, pid, 2)[1].tolist() == [5, 2]  # the caller narrows only once at most `width` are held
+
+
 def test_plan_batch_plans_each_seed_against_ground_truth_and_repeats_itself():
     """In 4 vmapped slots (finished ones refilled; a CPU's default is one slot without vmap, which the
     statistical tests' batches cover)."""

@@ -7,7 +7,10 @@ rounds of every running slot (a finished slot keeps its state) until every probl
 the problems' initial states wait in one device buffer, and after a round the finished slots write
 their final states into their problems' rows of it and take the next waiting problems (as batched
 GPU planners do; no trip to the host). So a batch costs about the rounds of its plans divided by
-``S``, not ``S`` times its slowest plan. The slot axis is sharded over the
+``S``, not ``S`` times its slowest plan. A round under ``vmap`` costs about the same for every slot,
+running or not, so once no problem waits and at most ``S / NARROW`` slots still hold one, those are
+compacted into a loop of that width: the slowest plans (up to ``max_rounds``) no longer hold all ``S``
+slots. The slot axis is sharded over the
 local devices (a 1-D mesh) when there are several and they divide ``S``: under ``shard_map`` each
 device loops over its own ``S / devices`` slots, the program that one device (a mesh of one) runs
 with that many slots.
@@ -34,6 +37,7 @@ from vmrrt.types import Spec, as_pytree
 
 CPU_SLOTS, ACCELERATOR_SLOTS = 1, 1024  # CPU, flagship at 20 %: 1.00 and 0.99 plans/s in 1 and 8 slots (16 seeds)
 REFILL = 64  # finished slots written out and refilled per round at most (more wait a round)
+NARROW = 32  # a batch of S slots narrows to S / NARROW slots for its last plans (at least one)
 AXIS = "plans"  # the mesh axis of the slots
 
 
@@ -51,9 +55,24 @@ def slot_count(n: int, max_slots: int | None = None) -> int:
     return min(1 << (n - 1).bit_length(), 1 << (m - 1).bit_length())
 
 
-def _loop(spec: Spec, st: PlannerSettings, slots: PlannerState, pid, buf: PlannerState, pvec, observer):
-    """Rounds of every running slot until every problem of ``buf`` has finished; returns ``buf`` with each
-    problem's final state in its row.
+def narrow_width(S: int) -> int:
+    """The slots a batch of ``S`` narrows to once no problem waits and at most that many still run."""
+    return max(1, S // NARROW) if S > 1 else 1
+
+
+def _narrowed(slots: PlannerState, pid, width: int):
+    """The slots that hold a problem (at most ``width`` of them), compacted into ``width`` slots."""
+    S = pid.shape[0]
+    sel = jnp.nonzero(pid >= 0, size=width, fill_value=S)[0]
+    at = jnp.minimum(sel, S - 1)
+    return jax.tree.map(lambda a: a[at], slots), jnp.where(sel < S, pid[at], -1)
+
+
+def _loop(spec: Spec, st: PlannerSettings, slots: PlannerState, pid, nxt, buf: PlannerState, pvec, observer,
+          until: int = 0):
+    """Rounds of every running slot until every problem of ``buf`` has finished, or (``until`` > 0) until no
+    problem waits and at most ``until`` slots hold one; returns ``(slots, pid, nxt, buf)``, ``buf`` with each
+    finished problem's final state in its row.
 
     ``buf`` (N rows) holds the waiting problems' initial states; ``pid`` (S,) the problem each slot holds (-1:
     none). After a round, up to ``R`` finished slots write their state into their problem's row of ``buf`` and
@@ -89,8 +108,11 @@ def _loop(spec: Spec, st: PlannerSettings, slots: PlannerState, pid, buf: Planne
         c = (slots, pid, nxt, buf)
         return jax.lax.cond(jnp.any((slots.status != Status.RUNNING) & (pid >= 0)), swap, lambda c: c, c)
 
-    nxt = jnp.int32(min(S, N))
-    return jax.lax.while_loop(lambda c: jnp.any(c[1] >= 0), body, (slots, pid, nxt, buf))[3]
+    def going(c):
+        held = jnp.sum(c[1] >= 0)
+        return (held > 0) & ((c[2] < N) | (held > until))
+
+    return jax.lax.while_loop(going, body, (slots, pid, nxt, buf))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3), donate_argnums=4)
@@ -104,7 +126,15 @@ def _plans(spec: Spec, st: PlannerSettings, mesh, per_device: int, buf: PlannerS
     def local(b, p, o):
         slots = jax.tree.map(lambda a: a[:per_device], b)  # the first problems of this device's rows
         pid = jnp.arange(per_device, dtype=jnp.int32)  # rows are a multiple of the slots
-        return _loop(spec, st, slots, pid, b, p, o)
+        nxt = jnp.int32(min(per_device, b.status.shape[0]))
+        narrow = narrow_width(per_device)
+        if narrow == per_device:
+            return _loop(spec, st, slots, pid, nxt, b, p, o)[3]
+        # the wide loop until its last few plans run alone, then those in a narrow one: a round under vmap
+        # costs about the same for every slot, running or not, and the slowest plans hold the batch
+        slots, pid, nxt, b = _loop(spec, st, slots, pid, nxt, b, p, o, until=narrow)
+        slots, pid = _narrowed(slots, pid, narrow)
+        return _loop(spec, st, slots, pid, nxt, b, p, o)[3]
 
     return jax.shard_map(local, mesh=mesh, in_specs=(P(AXIS), P(), P()), out_specs=P(AXIS), check_vma=False)(buf, pvec, observer)
 
