@@ -111,6 +111,8 @@ def main(argv=None):
 
 
 def _commit() -> str:
+    if os.environ.get("VMRRT_COMMIT"):  # a copy whose .git is absent or stale (results_io.git_state)
+        return os.environ["VMRRT_COMMIT"]
     try:
         return subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     except OSError:
