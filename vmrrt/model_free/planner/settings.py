@@ -90,8 +90,12 @@ class PlannerSettings:
       max_rounds:       rounds (the README gives the round counts of the benchmark plans)
       max_samples:      random samples drawn (None: no limit)
       max_time_s:       wall-clock seconds after compilation (None: no limit; not reproducible; host mode only)
-      max_measurements: readings the planner may take through the observer, exploration and
-                        teaching included
+
+    Measurement budget (it ends no plan):
+      max_measurements: readings the planner may take through the observer, teaching and the
+                        prefill included (``define`` refuses a budget they alone exceed); once it is
+                        spent the trees grow on the memory's data without exploring, until a budget
+                        above or the tree capacity ends the plan
 
     Post-processing:
       shortcut:         shortcut the path over checked edges (one batched call)
