@@ -80,6 +80,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="")
     ap.add_argument("--slots", type=int, default=1, help="plans in one vmapped round (a batch's round) ")
+    ap.add_argument("--out", default=None, help="the result file (default benchmarks/results/profile_round[_TAG].json)")
     args = ap.parse_args(argv)
     begun = results_io.start()
     scene = vmrrt.load_scene(os.path.join(ROOT, "scenes", "wam_occlusion.xml"))
@@ -117,6 +118,7 @@ def main(argv=None):
     jax.block_until_ready(states)
     walls = []
     for x in states:
+        x = jax.block_until_ready(jax.tree.map(jnp.copy, x))  # the single-slot round donates its input
         t = time.perf_counter()
         jax.block_until_ready(round_(x))
         walls.append(time.perf_counter() - t)
@@ -163,8 +165,9 @@ def main(argv=None):
     for r in rows:
         if "function" not in r:
             print(f"  {r['part']:24s} {r['share']:6.1%}  {r['launches_per_round']:7.0f} launches  {r['kernel_ms_per_round']:6.2f} ms")
-    path = os.path.join(results_io.RESULTS, f"profile_round{('_' + args.tag) if args.tag else ''}.json")
+    path = args.out or os.path.join(results_io.RESULTS, f"profile_round{('_' + args.tag) if args.tag else ''}.json")
     print("wrote", results_io.write(path, results_io.result("profile_round", settings, rows, begun)))
+    return path
 
 
 if __name__ == "__main__":

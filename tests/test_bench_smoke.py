@@ -39,6 +39,17 @@ def test_smoke_runs_every_benchmark(tmp_path):
     assert len(plan) == 1 and plan[0]["rounds"] >= 1
 
 
+def test_profile_round_maps_a_round_to_its_parts(tmp_path):
+    spec = importlib.util.spec_from_file_location("profile_round", os.path.join(ROOT, "benchmarks", "profile_round.py"))
+    profile_round = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(profile_round)
+    obj = json.load(open(profile_round.main(["--rounds", "1", "--warm", "1", "--out", str(tmp_path / "p.json")])))
+    assert set(obj) == LAYOUT and obj["settings"]["slots"] == 1 and obj["settings"]["wall_ms_per_round"] > 0
+    parts = {r["part"]: r for r in obj["rows"] if "function" not in r}
+    assert {"fits", "edge checks", "nearest node and kNN"} <= set(parts)  # the trace's kernels found their sources
+    assert abs(sum(r["share"] for r in parts.values()) - 1.0) < 1e-6
+
+
 def test_synthetic_gaps_only_obstacle_points():
     q, y = bench_run.synthetic(2000, seed=3, missing=0.3)
     gone = ~np.isfinite(y.reshape(2000, 12, 2)).all(-1)
