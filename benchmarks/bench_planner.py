@@ -65,6 +65,9 @@ def main(argv=None):
     ap.add_argument("--mode", choices=("device", "host"), default="device", help="single plans: the whole plan in one "
                     "compiled loop (device) or rounds driven from Python (host)")
     ap.add_argument("--batch", type=int, default=0, help="plan the seeds with vmrrt.plan_batch in this many slots")
+    ap.add_argument("--cold-rounds", type=int, default=0, help="with --batch: the cold (compiling) call plans the first "
+                    "group's problems with this round budget (rounds are a value: the same programs compile) instead "
+                    "of other seeds to the end; its time is then compilation and that many rounds")
     args = ap.parse_args(argv)
     overrides = _overrides(args.set, args.max_rounds)
     st = PlannerSettings(**overrides)
@@ -82,7 +85,7 @@ def main(argv=None):
         scene = vmrrt.load_scene(path)
         n_seeds = args.seeds if scene.name == "wam_occlusion" or args.variant_seeds is None else args.variant_seeds
         for outliers in args.outliers:
-            job = (path, outliers, args.noise, overrides, args.mode, args.batch)
+            job = (path, outliers, args.noise, overrides, args.mode, args.batch, args.cold_rounds)
             if args.workers > 1:
                 shares = [(job, list(range(w, n_seeds, args.workers)), w, args.workers) for w in range(args.workers)]
                 with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
@@ -97,7 +100,7 @@ def main(argv=None):
             table.append(_row(scene.name, outliers, rows, cold_s, cold_compile_s))
             _print(table[-1])
             _write(args.tag, dict(device=device, jax=jax.__version__, commit=_commit(), load_average=os.getloadavg(),
-                                  mode=args.mode, batch=args.batch, settings=st.__dict__, summary=table,
+                                  mode=args.mode, batch=args.batch, cold_rounds=args.cold_rounds, settings=st.__dict__, summary=table,
                                   trials=trials))  # after every level: a cut-off run keeps its rows
     if args.variants > 1:  # the variants pooled per level
         for outliers in args.outliers:
@@ -161,25 +164,34 @@ def _print(r: dict):
 
 def _plans(job, seeds, on_row=None) -> tuple[float, float, list[dict]]:
     """A cold plan (seed 10000: compilation), then the seeds' plans, one by one or in batches: (cold_s, cold
-    compile_s, rows).
+    compile_s, rows). With a batch and ``cold_rounds``, the cold call is the first group's problems under
+    that round budget (the same programs, each problem defined once).
 
     ``on_row(rows)`` is called with the rows so far after every plan (every batch)."""
-    path, outliers, noise, overrides, mode, batch = job
+    path, outliers, noise, overrides, mode, batch, cold_rounds = job
     st = PlannerSettings(**overrides)
     scene = vmrrt.load_scene(path)
     observer = world_for(scene, noise, outliers).observer()
+    problems = {}
+
+    def problem(seed):
+        if seed not in problems:
+            problems[seed] = plan_problem(scene, observer, seed, st)
+        return dict(problems[seed])
 
     def one(seed):
-        pr = plan_problem(scene, observer, seed, st)
+        pr = problem(seed)
         return plan_with(observer, scene.spec, pr.pop("start_y"), pr.pop("goal_s"), pr.pop("memory"), settings=st,
                          mode=mode, **pr)
 
-    def many(seeds):
-        return plan_batch_with(observer, scene.spec, [plan_problem(scene, observer, s, st) for s in seeds], settings=st,
-                               max_slots=batch)
+    def many(seeds, settings=st):
+        return plan_batch_with(observer, scene.spec, [problem(s) for s in seeds], settings=settings, max_slots=batch)
 
     t = time.perf_counter()
-    cold = many([10_000 + i for i in range(min(4 * batch, len(seeds)))])[0] if batch else one(10_000)  # a group's shape
+    if batch and cold_rounds:
+        cold = many(list(seeds)[:4 * batch], st.replace(max_rounds=cold_rounds))[0]
+    else:
+        cold = many([10_000 + i for i in range(min(4 * batch, len(seeds)))])[0] if batch else one(10_000)  # a group's shape
     cold_s = time.perf_counter() - t
     rows, seeds = [], list(seeds)
     groups = [seeds[i:i + 4 * batch] for i in range(0, len(seeds), 4 * batch)] if batch else [[s] for s in seeds]

@@ -32,7 +32,9 @@ BLOCKED = os.path.join(SCENES, "wam_blocked.xml")
 # module fixtures and compiled programs are made once), and files that share the session's flagship plans
 # form one group. Longest groups first, so that the two workers end together.
 SHARED_GROUPS = {"test_planner_stats.py": "flagship_plans", "test_servo_run.py": "flagship_plans"}
-LONGEST = ("flagship_plans", "test_planner.py", "test_plan_batch.py", "test_planner_modes.py", "test_cli.py",
+# test_planner_modes.py before test_plan_batch.py: a 4-slot batch finishes its last plan with the single plan's
+# program (batch._planned), which the modes' device plans leave in the session's persistent cache
+LONGEST = ("flagship_plans", "test_planner.py", "test_planner_modes.py", "test_plan_batch.py", "test_cli.py",
            "test_sweep_run.py", "test_bench_smoke.py", "test_rendered.py")  # minutes each on 2 cores (make test's --durations)
 
 

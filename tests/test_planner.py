@@ -75,8 +75,11 @@ def test_same_seed_same_plan_and_grading_fields_do_not_matter(flagship):
 
 def test_compilations_flat_across_rounds_and_plans(flagship):
     _, _, problem = flagship
-    warm = _plan(problem, settings=SHORT.replace(max_rounds=40), seed=3)  # a solved plan traces every kernel
-    assert warm.solved, warm.failure_reason
+    # a solved plan traces every kernel; which seeds solve in 40 rounds depends on the CPU's arithmetic (XLA
+    # compiles for the host's instruction set), so the first solved one of a few
+    warm = next((p for p in (_plan(problem, settings=SHORT.replace(max_rounds=40), seed=s) for s in (3, 6, 7, 8, 9))
+                 if p.solved), None)
+    assert warm is not None, "none of seeds 3, 6-9 solved the flagship in 40 rounds"
     traces = dict(TRACES)
     _plan(problem, settings=SHORT.replace(max_rounds=40), seed=5)  # may compile its path-length bucket (finishing)
     assert {k: v for k, v in TRACES.items() if k != "finish"} == {k: v for k, v in traces.items() if k != "finish"}

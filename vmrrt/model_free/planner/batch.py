@@ -8,9 +8,10 @@ the problems' initial states wait in one device buffer, and after a round the fi
 their final states into their problems' rows of it and take the next waiting problems (as batched
 GPU planners do; no trip to the host). So a batch costs about the rounds of its plans divided by
 ``S``, not ``S`` times its slowest plan. A round under ``vmap`` costs about the same for every slot,
-running or not, so once no problem waits and at most ``S / NARROW`` slots still hold one, those are
-compacted into a loop of that width: the slowest plans (up to ``max_rounds``) no longer hold all ``S``
-slots. The slot axis is sharded over the
+running or not, so once no problem waits and at most ``S / NARROW`` slots still hold one, those
+finish as a batch of that width of their own (a second compiled call: the program a batch of that
+width, or for one slot a single plan, compiles, so it is shared with those): the slowest plans (up to
+``max_rounds``) no longer hold all ``S`` slots. The slot axis is sharded over the
 local devices (a 1-D mesh) when there are several and they divide ``S``: under ``shard_map`` each
 device loops over its own ``S / devices`` slots, the program that one device (a mesh of one) runs
 with that many slots.
@@ -29,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vmrrt.model_free.compile_clock import TRACES, compile_seconds
-from vmrrt.model_free.planner.loop import compiled_settings, plan_step
+from vmrrt.model_free.planner.loop import compiled_settings, jit_plan, plan_step
 from vmrrt.model_free.planner.proposals import param_vector
 from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.state import PlannerState, Status
@@ -115,11 +116,13 @@ def _loop(spec: Spec, st: PlannerSettings, slots: PlannerState, pid, nxt, buf: P
     return jax.lax.while_loop(going, body, (slots, pid, nxt, buf))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3), donate_argnums=4)
-def _plans(spec: Spec, st: PlannerSettings, mesh, per_device: int, buf: PlannerState, pvec, observer) -> PlannerState:
-    """Every problem of ``buf`` planned: ``_loop`` on each device of ``mesh`` over its own slots and its own
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=5)
+def _plans(spec: Spec, st: PlannerSettings, mesh, per_device: int, until: int, buf: PlannerState, pvec, observer):
+    """The problems of ``buf`` planned: ``_loop`` on each device of ``mesh`` over its own slots and its own
     rows of ``buf``, ``per_device`` slots each (``shard_map``: every device loops on its own, with no traffic
-    between devices; one device is a mesh of one, so it runs the same program)."""
+    between devices; one device is a mesh of one, so it runs the same program). Returns ``(buf, slots, pid)``;
+    with ``until`` > 0 a device stops once no problem of its rows waits and at most ``until`` of its slots
+    hold one (``slots`` and ``pid``: those plans, unfinished)."""
     TRACES["plan_batch"] += 1
     P = jax.sharding.PartitionSpec
 
@@ -127,16 +130,68 @@ def _plans(spec: Spec, st: PlannerSettings, mesh, per_device: int, buf: PlannerS
         slots = jax.tree.map(lambda a: a[:per_device], b)  # the first problems of this device's rows
         pid = jnp.arange(per_device, dtype=jnp.int32)  # rows are a multiple of the slots
         nxt = jnp.int32(min(per_device, b.status.shape[0]))
-        narrow = narrow_width(per_device)
-        if narrow == per_device:
-            return _loop(spec, st, slots, pid, nxt, b, p, o)[3]
-        # the wide loop until its last few plans run alone, then those in a narrow one: a round under vmap
-        # costs about the same for every slot, running or not, and the slowest plans hold the batch
-        slots, pid, nxt, b = _loop(spec, st, slots, pid, nxt, b, p, o, until=narrow)
-        slots, pid = _narrowed(slots, pid, narrow)
-        return _loop(spec, st, slots, pid, nxt, b, p, o)[3]
+        slots, pid, _, b = _loop(spec, st, slots, pid, nxt, b, p, o, until=until)
+        return b, slots, pid
 
-    return jax.shard_map(local, mesh=mesh, in_specs=(P(AXIS), P(), P()), out_specs=P(AXIS), check_vma=False)(buf, pvec, observer)
+    return jax.shard_map(local, mesh=mesh, in_specs=(P(AXIS), P(), P()), out_specs=P(AXIS),
+                         check_vma=False)(buf, pvec, observer)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _gather(mesh, width: int, slots: PlannerState, pid):
+    """Each device's slots that hold a problem, compacted into ``width`` rows (``_narrowed``); an empty row is
+    marked finished (it plans nothing). Returns ``(rest, rest_pid)``."""
+    P = jax.sharding.PartitionSpec
+
+    def local(s, p):
+        rest, rpid = _narrowed(s, p, width)
+        return rest.replace(status=jnp.where(rpid >= 0, rest.status, jnp.int32(Status.ROUNDS))), rpid
+
+    return jax.shard_map(local, mesh=mesh, in_specs=(P(AXIS), P(AXIS)), out_specs=P(AXIS), check_vma=False)(slots, pid)
+
+
+@functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
+def _scatter(mesh, buf: PlannerState, rest: PlannerState, rest_pid):
+    """``buf`` with each row of ``rest`` written into its problem's row (``rest_pid``; -1: none), per device."""
+    P = jax.sharding.PartitionSpec
+
+    def local(b, r, p):
+        N = b.status.shape[0]
+        return jax.tree.map(lambda x, y: x.at[jnp.where(p >= 0, p, N)].set(y, mode="drop"), b, r)
+
+    return jax.shard_map(local, mesh=mesh, in_specs=(P(AXIS), P(AXIS), P(AXIS)), out_specs=P(AXIS),
+                         check_vma=False)(buf, rest, rest_pid)
+
+
+@jax.jit
+def _unstack(rest: PlannerState) -> PlannerState:
+    return jax.tree.map(lambda a: a[0], rest)
+
+
+@jax.jit
+def _stack(one: PlannerState) -> PlannerState:
+    return jax.tree.map(lambda a: a[None], one)
+
+
+def _planned(spec: Spec, st: PlannerSettings, mesh, per_device: int, buf: PlannerState, pvec, observer) -> PlannerState:
+    """Every problem of ``buf`` planned in ``per_device`` slots a device; a wide batch finishes its last plans
+    as a batch of their own, ``narrow_width(per_device)`` slots a device: a round under vmap costs about the
+    same for every slot, running or not, and the slowest plans would hold every slot. The narrow phase is
+    the program a batch (or, one slot on one device, a single plan: ``loop.jit_plan``) of that width
+    compiles, so it is shared with those."""
+    narrow = narrow_width(per_device)
+    if narrow == per_device:
+        return _plans(spec, st, mesh, per_device, 0, buf, pvec, observer)[0]
+    buf, slots, pid = _plans(spec, st, mesh, per_device, narrow, buf, pvec, observer)
+    rest, rest_pid = _gather(mesh, narrow, slots, pid)
+    if mesh.size == 1 and narrow == 1:
+        if int(np.asarray(rest_pid)[0]) < 0:  # no plan left
+            return buf
+        # one plan left: run it as a single plan does (its program, its placement)
+        rest = _stack(jit_plan(spec, st, jax.device_put(_unstack(rest), mesh.devices.flat[0]), pvec, observer))
+    else:
+        rest = _plans(spec, st, mesh, narrow, 0, rest, pvec, observer)[0]
+    return _scatter(mesh, buf, rest, rest_pid)
 
 
 def _mesh(S: int, shard: bool):
@@ -180,7 +235,7 @@ def run_batch(observer, spec: Spec, states: PlannerState, st: PlannerSettings, m
     buf = take_rows(states, np.where(order < n, order, 0))
     buf = buf.replace(status=np.where(order < n, buf.status, np.int32(Status.ROUNDS)).astype(np.int32))
     buf = jax.device_put(buf, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS)))
-    buf = _plans(spec, cst, mesh, S // D, buf, pvec, obs)
+    buf = _planned(spec, cst, mesh, S // D, buf, pvec, obs)
     # what the plans are made of (birrt._result): of the memory only its joint angles (the outlier-labelled
     # samples' are Plan.outlier_q), the readings stay on the device
     fetched = jax.device_get(buf.replace(my=None, mv=None, free=None, node_of=None))

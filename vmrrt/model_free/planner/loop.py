@@ -268,6 +268,8 @@ def run(observer, spec: Spec, state: PlannerState, st: PlannerSettings, mode: st
         if st.max_time_s is not None:
             raise ValueError("settings.max_time_s needs host mode (a wall-clock budget is not reproducible on the device)")
         t = time.perf_counter()
+        # committed to its device, as a batch's last plan is (batch._planned): jit keys its programs on that
+        state = jax.device_put(state, jax.devices()[0])
         state = jit_plan(spec, compiled_settings(st), state, pvec, as_pytree(observer))
         jax.block_until_ready(state.status)
         times["compile_s"] = compile_seconds() - c0
