@@ -165,19 +165,33 @@ def bench_fits(smoke: bool, repeats: int, baseline: str | None = None, memories=
 
 
 def bench_knn(smoke: bool, repeats: int):
-    from vmrrt.model_free.memory import Memory, knn
+    """``knn`` through the memory's grid index (memories of at least ``INDEX_CAPACITY`` rows) beside the
+    brute force on the same memory and queries; the share of queries the index answers itself."""
+    from vmrrt.model_free import cell_index
+    from vmrrt.model_free.memory import INDEX_CAPACITY, Memory, knn
 
     B, k = (64, 16) if smoke else (4096, 32)
     rows = []
     for n in ([512] if smoke else [10_000, 100_000, 1_000_000]):
         q, y = synthetic(n, seed=n)
-        mem = Memory.from_samples(q, y)
+        mem = Memory.from_samples(q, y, capacity=max(n, INDEX_CAPACITY) if n >= 100_000 or smoke else n)
         queries = jnp.asarray(q[np.random.default_rng(1).integers(0, n, B)] + 1e-3)
         f = jax.jit(lambda m, x: knn(m, x, k).idx)
-        t, first = _best(lambda: f(mem, queries), repeats)
-        rows.append(dict(kernel="knn", B=B, memory=n, k=k, seconds=t, first_call_s=first, queries_per_s=B / t))
-        _line(rows[-1], "queries_per_s")
-    return {}, rows
+        cells = {"knn_brute": lambda: f(mem.replace(index=None), queries)}
+        extra = {}
+        if mem.index is not None:
+            cells["knn_index"] = lambda: f(mem, queries)
+            exact = cell_index.search(mem.index, mem.q, mem.valid, queries, k, jnp.inf, jnp.full(B, -1))[2]
+            same = np.mean([set(a) == set(b) for a, b in zip(np.asarray(f(mem, queries)),
+                                                             np.asarray(f(mem.replace(index=None), queries)))])
+            extra = dict(index_exact_share=float(jnp.mean(exact)), same_sets_as_brute=float(same),
+                         capacity=mem.capacity, cell_side=float(mem.index.h))
+        for name, (t, first, c) in _interleaved(cells, repeats).items():
+            rows.append(dict(kernel=name, B=B, memory=n, k=k, seconds=t, first_call_s=first, cpu_seconds=c,
+                             queries_per_s=B / t, **(extra if name == "knn_index" else {})))
+            _line(rows[-1], "queries_per_s")
+    return dict(synthetic="a 0.1 rad ball, uniform", index_capacity=INDEX_CAPACITY,
+                timing_order="repeats interleaved across kernels"), rows
 
 
 # ---- the camera, validity, servo -----------------------------------------------------------------

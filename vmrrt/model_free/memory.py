@@ -9,8 +9,11 @@ distance but keeps only the minimum of each group of ``g ≈ sqrt(capacity / k)`
 rows, then ``top_k`` picks the ``k`` groups of smallest minima (they hold the ``k`` nearest
 rows) and the ``k`` nearest of their ``k · g`` rows. Distance work stays ``O(B · capacity ·
 nq)`` but selection falls to ``O(B · (capacity / g + k · g))`` and memory to
-``O(B · capacity / g)``. It serves 1e3–1e6 samples; its cost still grows with the capacity,
-not the neighbourhood (``benchmarks/bench_jacobian.py`` measures it).
+``O(B · capacity / g)``; its cost grows with the capacity, not the neighbourhood. A memory of
+at least ``INDEX_CAPACITY`` rows also carries an exact grid index (``vmrrt.model_free.cell_index``,
+built by ``create``/``from_samples``, rebuilt by ``add``), which ``knn`` reads first: a query
+then costs its neighbourhood's rows, and falls back to the brute force where the index cannot
+prove its answer (``benchmarks/run.py --only knn`` measures both).
 """
 
 from __future__ import annotations
@@ -20,6 +23,11 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from vmrrt.model_free import cell_index
+from vmrrt.model_free.cell_index import CellIndex
+
+INDEX_CAPACITY = 1 << 18  # memories of this many rows or more carry a CellIndex (below, brute force is as fast: bench knn)
 
 
 def _static():
@@ -38,6 +46,8 @@ class Memory:
       count:    number of rows filled                                      ()
       capacity: number of rows (static)
       nq, ny:   sizes (static)
+      index:    the rows' ``CellIndex`` (capacity >= ``INDEX_CAPACITY``; else None), of the rows
+                valid when it was built: ``add`` rebuilds it, ``replace(q=...)`` must too (``indexed``)
     """
 
     q: jax.Array
@@ -47,6 +57,7 @@ class Memory:
     capacity: int = _static()
     nq: int = _static()
     ny: int = _static()
+    index: CellIndex | None = None
 
     @classmethod
     def create(cls, capacity: int, nq: int, ny: int, dtype=jnp.float32) -> "Memory":
@@ -64,7 +75,13 @@ class Memory:
             capacity=capacity,
             nq=nq,
             ny=ny,
-        )
+        ).indexed()
+
+    def indexed(self) -> "Memory":
+        """This memory with its ``CellIndex`` (re)built when its capacity is at least ``INDEX_CAPACITY``."""
+        if self.capacity < INDEX_CAPACITY:
+            return self
+        return self.replace(index=_build_index(self.q, self.valid))
 
     @classmethod
     def from_samples(cls, q, y, capacity: int | None = None) -> "Memory":
@@ -83,7 +100,8 @@ class Memory:
         ok = np.all(np.isfinite(q), axis=1)
         mq, my, mv = np.zeros((cap, q.shape[1]), np.float32), np.full((cap, y.shape[1]), np.nan, np.float32), np.zeros(cap, bool)
         mq[:n], my[:n], mv[:n] = np.where(ok[:, None], q, 0.0), y, ok
-        return empty.replace(q=jnp.asarray(mq), y=jnp.asarray(my), valid=jnp.asarray(mv), count=jnp.asarray(n, jnp.int32))
+        return empty.replace(q=jnp.asarray(mq), y=jnp.asarray(my), valid=jnp.asarray(mv),
+                             count=jnp.asarray(n, jnp.int32)).indexed()
 
     @property
     def npts(self) -> int:
@@ -119,7 +137,12 @@ class Memory:
             y=self.y.at[rows].set(y, mode="drop"),
             valid=self.valid.at[rows].set(ok, mode="drop"),
             count=jnp.minimum(self.count + n, self.capacity).astype(jnp.int32),
-        )
+        ).indexed()
+
+
+@jax.jit
+def _build_index(q, valid) -> CellIndex:
+    return cell_index.build(q, valid)
 
 
 @jax.tree_util.register_dataclass
@@ -155,9 +178,12 @@ def knn(
     chunk: int | None = None,
     group: int | None = None,
 ) -> Neighbors:
-    """Batched, radius-limited k-nearest neighbours in joint space: exact two-stage brute force.
+    """Batched, radius-limited k-nearest neighbours in joint space, exact: the memory's ``CellIndex``
+    where it has one (queries it cannot answer exactly, and all of them under ``vmap``, where
+    ``lax.switch`` runs every branch, go to the brute force), else the two-stage brute force
+    (``knn_brute``).
 
-    Memory rows are taken in consecutive groups of ``group`` rows. Stage 1 computes every
+    The brute force: memory rows are taken in consecutive groups of ``group`` rows. Stage 1 computes every
     query-row distance but keeps only each group's smallest, in one fused elementwise pass
     (the memory laid out group-major, so the minimum over a group is a running ``minimum``
     of contiguous arrays; nothing of size ``B · capacity`` is stored). Stage 2 selects the
@@ -189,6 +215,45 @@ def knn(
     exclude = jnp.full((B,), -1, jnp.int32) if exclude is None else jnp.asarray(exclude, jnp.int32)
     if exclude.shape != (B,):
         raise ValueError(f"knn expects exclude of shape ({B},), got {exclude.shape}")
+    if memory.index is None:
+        d2, idx = knn_brute(memory, q, k, exclude, chunk, group)
+    else:
+        d2, idx, exact = cell_index.search(memory.index, memory.q, memory.valid, q, k, radius, exclude)
+        d2, idx = _brute_where(~exact, memory, q, k, exclude, chunk, group, d2, idx)
+    radius = jnp.asarray(radius, q.dtype)
+    mask = jnp.isfinite(d2) & (d2 <= radius**2)
+    idx = jnp.where(mask, idx, -1)
+    dist = jnp.where(mask, jnp.sqrt(jnp.where(mask, d2, 0.0)), jnp.inf)
+    yk = memory.y[jnp.maximum(idx, 0)].reshape(B, k, memory.npts, 2)
+    point_count = jnp.sum(mask[..., None] & jnp.all(jnp.isfinite(yk), axis=-1), axis=1)
+    return Neighbors(idx, dist, mask, point_count.astype(jnp.int32))
+
+
+def _brute_where(miss, memory: Memory, q, k, exclude, chunk, group, d2, idx):
+    """``(d2, idx)`` with the queries ``miss`` (B,) answered by ``knn_brute``: none, up to B / 8 of them
+    compacted into one call, or all."""
+    B = q.shape[0]
+    F = max(1, B // 8)
+    n = jnp.sum(miss)
+
+    def few(_):
+        sel = jnp.nonzero(miss, size=F, fill_value=0)[0]
+        bd2, bidx = knn_brute(memory, q[sel], k, exclude[sel], chunk, group)
+        at = jnp.where(jnp.arange(F) < n, sel, B)
+        return d2.at[at].set(bd2, mode="drop"), idx.at[at].set(bidx, mode="drop")
+
+    def every(_):
+        bd2, bidx = knn_brute(memory, q, k, exclude, chunk, group)
+        return jnp.where(miss[:, None], bd2, d2), jnp.where(miss[:, None], bidx, idx)
+
+    branch = jnp.where(n == 0, 0, jnp.where(n <= F, 1, 2))
+    return jax.lax.switch(branch, [lambda _: (d2, idx), few, every], None)
+
+
+def knn_brute(memory: Memory, q, k: int, exclude, chunk: int | None = None, group: int | None = None):
+    """The two-stage brute force of ``knn`` (its docstring): squared distances and rows of the ``k``
+    nearest valid rows, nearest first, inf where fewer (B, k) each; no radius."""
+    B, nq = q.shape
     g = _group_size(memory.capacity, k) if group is None else int(group)
     g = max(1, min(g, memory.capacity))
     ngroups = -(-memory.capacity // g)
@@ -234,15 +299,7 @@ def knn(
     cand = mq[gid].reshape(B, kg * g, nq)
     d2c = dist2([cand[..., j] for j in range(nq)], rows, mv.reshape(-1)[rows])
     neg, pos = jax.lax.top_k(-d2c, k)
-    d2, idx = -neg, jnp.take_along_axis(rows, pos, axis=1)
-
-    radius = jnp.asarray(radius, q.dtype)
-    mask = jnp.isfinite(d2) & (d2 <= radius**2)
-    idx = jnp.where(mask, idx, -1)
-    dist = jnp.where(mask, jnp.sqrt(jnp.where(mask, d2, 0.0)), jnp.inf)
-    yk = memory.y[jnp.maximum(idx, 0)].reshape(B, k, memory.npts, 2)
-    point_count = jnp.sum(mask[..., None] & jnp.all(jnp.isfinite(yk), axis=-1), axis=1)
-    return Neighbors(idx, dist, mask, point_count.astype(jnp.int32))
+    return -neg, jnp.take_along_axis(rows, pos, axis=1)
 
 
 def knn_reference(q_mem: np.ndarray, valid: np.ndarray, q: np.ndarray, k: int, radius: float = np.inf):
@@ -254,4 +311,4 @@ def knn_reference(q_mem: np.ndarray, valid: np.ndarray, q: np.ndarray, k: int, r
     return np.where(dk <= radius, idx, -1), dk
 
 
-__all__ = ["Memory", "Neighbors", "knn", "knn_reference"]
+__all__ = ["Memory", "Neighbors", "knn", "knn_brute", "knn_reference", "INDEX_CAPACITY"]
