@@ -132,3 +132,32 @@ def test_smallest_singular_value_matches_numpy_svd():
     assert np.all(got[2::4] == 0.0)
     wide = jnp.asarray(J[:3].transpose(0, 2, 1), jnp.float32)  # (4, 8): min(m, n) = 4 singular values
     np.testing.assert_allclose(jax.vmap(smallest_singular_value)(wide), want[:3], rtol=1e-4, atol=1e-2)
+
+
+def test_cheap_gradient_signed_distance_has_the_value_and_the_gradient():
+    """The smoothing's hull distance: the value of ``signed_distance`` to the bit, its gradient through the
+    winning axis only equal to reverse mode through every axis (apart, overlapping, missing points).
+    Gradients are compared in float64 and against the reference run op by op: in float32, and in a compiled
+    program (which fuses products), a near tie between two axes may go either way, and each choice is a
+    valid gradient of the nearly tied maximum."""
+    from vmrrt.model_free.geometry import signed_distance_cheap_grad
+
+    rng = np.random.default_rng(0)
+    grad_full = jax.grad(signed_distance, argnums=(0, 1))
+    grad_cheap = jax.jit(jax.grad(signed_distance_cheap_grad, argnums=(0, 1)))
+    signs = set()
+    for t in range(200):
+        a = (rng.normal(size=(4, 2)) * 50 + 200).astype(np.float32)
+        b = (rng.normal(size=(8, 2)) * 50 + 200 + rng.normal(size=2) * 80).astype(np.float32)
+        if t % 5 == 0:
+            a[rng.integers(4)] = np.nan
+        if t % 3 == 0:
+            b[rng.integers(8, size=3)] = np.nan
+        v = float(signed_distance(a, b))
+        signs.add(v > 0)
+        assert float(signed_distance_cheap_grad(a, b)) == v
+        with jax.enable_x64(True):
+            a64, b64 = jnp.asarray(a, jnp.float64), jnp.asarray(b, jnp.float64)
+            for g, h in zip(grad_full(a64, b64), grad_cheap(a64, b64)):
+                np.testing.assert_allclose(np.nan_to_num(np.asarray(h)), np.nan_to_num(np.asarray(g)), atol=1e-9)
+    assert signs == {True, False}  # both regimes were met

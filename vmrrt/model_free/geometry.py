@@ -152,6 +152,50 @@ def signed_distance(
     return jnp.where(jnp.any(am) & jnp.any(bm), sd, jnp.inf)
 
 
+def signed_distance_cheap_grad(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``signed_distance(a, b)``'s value, with the gradient taken through the axis attaining it only.
+
+    The signed distance is a maximum of axis gaps, so its gradient (almost everywhere) is the gradient of
+    the winning gap, the axis's own dependence on the points included. Reverse mode through
+    ``signed_distance`` still runs the backward pass of every candidate axis; here the value comes
+    from ``signed_distance`` without a gradient and the winning axis's gap is recomputed from its two
+    defining points, so the backward pass is one axis. Shapes as ``signed_distance``.
+    """
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    full = jax.lax.stop_gradient(signed_distance(a, b))
+    am, bm = delivered(a), delivered(b)
+    za, zb = jnp.where(am[:, None], a, 0.0), jnp.where(bm[:, None], b, 0.0)
+    ia, ja = _pairs(a.shape[0])
+    ib, jb = _pairs(b.shape[0])
+    # the candidate axes as (first point, second point, kind): pair normals of a, of b, then a_i - b_j
+    da, db = np.repeat(np.arange(a.shape[0]), b.shape[0]), np.tile(np.arange(b.shape[0]), a.shape[0])
+    pts = jnp.concatenate([za, zb])
+    first = jnp.asarray(np.concatenate([ia, a.shape[0] + ib, da]), jnp.int32)
+    second = jnp.asarray(np.concatenate([ja, a.shape[0] + jb, a.shape[0] + db]), jnp.int32)
+    n_normals = ia.size + ib.size
+    big = jnp.inf
+
+    def gap(k, p):
+        d = p[second[k]] - p[first[k]]
+        normal = jnp.stack([-d[..., 1], d[..., 0]], -1)
+        axis = jnp.where((k < n_normals)[..., None], normal, -d)  # a_i - b_j: -(b_j - a_i)
+        sq = jnp.sum(axis * axis, -1)
+        ok = (sq > _EPS) & jnp.concatenate([am, bm])[first[k]] & jnp.concatenate([am, bm])[second[k]]
+        axis = axis / jnp.sqrt(jnp.where(ok, sq, 1.0))[..., None]
+        pa = axis[..., None, 0] * za[:, 0] + axis[..., None, 1] * za[:, 1]
+        pb = axis[..., None, 0] * zb[:, 0] + axis[..., None, 1] * zb[:, 1]
+        a_lo, a_hi = jnp.min(jnp.where(am, pa, big), -1), jnp.max(jnp.where(am, pa, -big), -1)
+        b_lo, b_hi = jnp.min(jnp.where(bm, pb, big), -1), jnp.max(jnp.where(bm, pb, -big), -1)
+        normal_gap = jnp.maximum(a_lo - b_hi, b_lo - a_hi)  # both signs of a normal
+        g = jnp.where(k < n_normals, normal_gap, a_lo - b_hi)
+        return jnp.where(ok, g, -big)
+
+    best = jnp.argmax(jax.lax.stop_gradient(gap(jnp.arange(first.size), pts)))
+    g = gap(best, pts)
+    g = jnp.where(jnp.isfinite(g), g, 0.0)
+    return full + (g - jax.lax.stop_gradient(g))
+
+
 def convex_hull(p: jax.Array, mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """Convex hull of the delivered points by gift wrapping, with a static size.
 

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from vmrrt.model_free.geometry import signed_distance_cheap_grad
 from vmrrt.types import Spec
 from vmrrt.model_free.validity import UNBOUNDED, UNDECIDED_PX, edge_points, fov_margin, joint_margin, occlusion_margin
 
@@ -28,6 +29,12 @@ BARRIER_POINTS = 8  # points per edge of the barrier (at most L; the result is r
 def path_length(q: np.ndarray) -> float:
     """Joint-space length of a polyline (K, nq), rad."""
     return float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=1)))
+
+
+def _distance_grad(s, o):
+    """Zero, with the gradient of the hull distance of ``s`` and ``o`` (``signed_distance_cheap_grad``)."""
+    g = signed_distance_cheap_grad(s, o)
+    return g - jax.lax.stop_gradient(g)
 
 
 def descent(spec: Spec, K: int, L: int, steps: int):
@@ -45,7 +52,9 @@ def descent(spec: Spec, K: int, L: int, steps: int):
 
         def point(qq, yy):
             s, o = jnp.split(yy.reshape(spec.npts, 2), [spec.ntarget])
-            occ = occlusion_margin(s, o)[0] if spec.nobstacle else jnp.asarray(1e6, qq.dtype)
+            # the margin's value; its gradient through the hull distance's winning axis only (the same, cheaper)
+            occ = (jax.lax.stop_gradient(occlusion_margin(s, o)[0]) + _distance_grad(s, o) if spec.nobstacle
+                   else jnp.asarray(1e6, qq.dtype))
             return fov_margin(s, spec.image_size), occ, joint_margin(qq, lo, hi)
 
         return jax.vmap(point)(q_t, y_t)
