@@ -114,10 +114,17 @@ def main(argv=None):
 
 
 def _commit() -> str:
-    if os.environ.get("VMRRT_COMMIT"):  # a copy whose .git is absent or stale (results_io.git_state)
+    """The commit of the vmrrt package that runs: its checkout's HEAD (the checkout the package lies at the top
+    of, not this script's, which may differ in an A/B run); "" for a copy outside git, unless ``VMRRT_COMMIT``
+    names it (a copy whose .git is absent or stale: results_io.git_state)."""
+    if os.environ.get("VMRRT_COMMIT"):
         return os.environ["VMRRT_COMMIT"]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(vmrrt.__file__)))
     try:
-        return subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+        top = subprocess.run(["git", "-C", root, "rev-parse", "--show-toplevel"], capture_output=True, text=True).stdout.strip()
+        if not top or os.path.realpath(top) != os.path.realpath(root):
+            return ""
+        return subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     except OSError:
         return ""
 
