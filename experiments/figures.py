@@ -53,6 +53,7 @@ FIGURES = {  # sweep name: (x parameter, panels)
     "ompl": ("outlier_ratio", ("success", "clean", "time", "time_all")),
     "direct_vs_planned": ("experiment", ("reached", "margin")),
     "ompl_single": ("outlier_ratio", ("success", "time")),
+    "ompl_zero": ("outlier_ratio", ("success", "clean", "time", "time_all")),
 }
 # a sweep whose figure also draws the planners of another database, renamed: ompl_single.toml is ompl.toml's
 # vmrrt side run alone, one plan a call
