@@ -75,6 +75,8 @@ def test_index_answers_an_even_memory_itself_and_follows_add():
     assert int(nb.idx[0, 0]) == N  # the new row, found through the rebuilt index
     under_jit = jax.jit(lambda m, a, b: m.add(a, b))(mem, far, np.zeros((1, NY), np.float32))
     assert int(knn(under_jit, jnp.asarray(far + 0.01), 1).idx[0, 0]) == N
+    moved = mem.replace(q=mem.q.at[7].set(far[0]))  # new joint angles: the index follows, no stale answer
+    assert int(knn(moved, jnp.asarray(far + 0.01), 1).idx[0, 0]) == 7
 
 
 def test_small_memories_stay_brute_force():

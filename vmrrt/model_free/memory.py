@@ -46,8 +46,8 @@ class Memory:
       count:    number of rows filled                                      ()
       capacity: number of rows (static)
       nq, ny:   sizes (static)
-      index:    the rows' ``CellIndex`` (capacity >= ``INDEX_CAPACITY``; else None), of the rows
-                valid when it was built: ``add`` rebuilds it, ``replace(q=...)`` must too (``indexed``)
+      index:    the rows' ``CellIndex`` (capacity >= ``INDEX_CAPACITY``; else None): ``add`` and a
+                ``replace`` of ``q`` or ``valid`` rebuild it
     """
 
     q: jax.Array
@@ -101,14 +101,18 @@ class Memory:
         mq, my, mv = np.zeros((cap, q.shape[1]), np.float32), np.full((cap, y.shape[1]), np.nan, np.float32), np.zeros(cap, bool)
         mq[:n], my[:n], mv[:n] = np.where(ok[:, None], q, 0.0), y, ok
         return empty.replace(q=jnp.asarray(mq), y=jnp.asarray(my), valid=jnp.asarray(mv),
-                             count=jnp.asarray(n, jnp.int32)).indexed()
+                             count=jnp.asarray(n, jnp.int32))  # an indexed memory's replace rebuilds the index
 
     @property
     def npts(self) -> int:
         return self.ny // 2
 
     def replace(self, **kw) -> "Memory":
-        return dataclasses.replace(self, **kw)
+        """A copy with fields replaced; new ``q`` or ``valid`` rebuild the index (a stale one would miss rows)."""
+        out = dataclasses.replace(self, **kw)
+        if out.index is not None and "index" not in kw and ("q" in kw or "valid" in kw):
+            return out.indexed()
+        return out
 
     def add(self, q: jax.Array, y: jax.Array) -> "Memory":
         """Appends samples ``q`` (n, nq), ``y`` (n, ny) and returns the grown memory.
@@ -137,7 +141,7 @@ class Memory:
             y=self.y.at[rows].set(y, mode="drop"),
             valid=self.valid.at[rows].set(ok, mode="drop"),
             count=jnp.minimum(self.count + n, self.capacity).astype(jnp.int32),
-        ).indexed()
+        )
 
 
 @jax.jit
