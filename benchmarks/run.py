@@ -19,6 +19,9 @@ Benchmarks (one result file each, ``benchmarks/results/<name>_<device>.json``):
               on a generated variant
               (``benchmarks/cold_start.py``; smoke: ``vmrrt scene``)
 
+``--large`` (the default on an accelerator) runs the sizes of the README's one-H100 goals: fits and kNN at
+B = 65536, ``observe`` at B = 1e6, ``check_points`` at B = 4e6 (edges 4e5), servo 1e5 rollouts.
+
 Timings are after compilation, the least disturbed (minimum) of ``repeats`` calls (the machine is
 shared); the first call is reported apart (``first_call_s``). No timing is asserted anywhere.
 """
@@ -129,7 +132,7 @@ def _interleaved(cells: dict, repeats: int) -> dict:
     return {name: (min(wall[name]), first[name], min(cpu[name])) for name in cells}
 
 
-def bench_fits(smoke: bool, repeats: int, baseline: str | None = None, memories=None):
+def bench_fits(smoke: bool, repeats: int, large: bool = False, baseline: str | None = None, memories=None):
     """Tukey fits (and, with ``baseline``, the same call at that commit: before/after in one run) beside the
     plain-JAX Huber IRLS reference, complete and gappy data."""
     from vmrrt.model_free.estimate import estimate_jacobians
@@ -140,7 +143,7 @@ def bench_fits(smoke: bool, repeats: int, baseline: str | None = None, memories=
         import baseline as baseline_mod
 
         base = baseline_mod.load(baseline)
-    B, k = (64, 16) if smoke else (4096, 32)
+    B, k = (64, 16) if smoke else (65_536 if large else 4096, 32)
     memories = memories or ([512] if smoke else [10_000, 1_000_000])
     rows = []
     for n in memories:
@@ -164,13 +167,13 @@ def bench_fits(smoke: bool, repeats: int, baseline: str | None = None, memories=
                 baseline=baseline, timing_order="repeats interleaved across kernels"), rows
 
 
-def bench_knn(smoke: bool, repeats: int):
+def bench_knn(smoke: bool, repeats: int, large: bool = False):
     """``knn`` through the memory's grid index (memories of at least ``INDEX_CAPACITY`` rows) beside the
     brute force on the same memory and queries; the share of queries the index answers itself."""
     from vmrrt.model_free import cell_index
     from vmrrt.model_free.memory import INDEX_CAPACITY, Memory, knn
 
-    B, k = (64, 16) if smoke else (4096, 32)
+    B, k = (64, 16) if smoke else (65_536 if large else 4096, 32)
     rows = []
     for n in ([512] if smoke else [10_000, 100_000, 1_000_000]):
         q, y = synthetic(n, seed=n)
@@ -196,13 +199,13 @@ def bench_knn(smoke: bool, repeats: int):
 
 # ---- the camera, validity, servo -----------------------------------------------------------------
 
-def bench_observe(smoke: bool, repeats: int):
+def bench_observe(smoke: bool, repeats: int, large: bool = False):
     import vmrrt
 
     scene = vmrrt.load_scene(FLAGSHIP)
     world = vmrrt.World(scene, noise_px=0.5, outlier_ratio=0.2)
     rows = []
-    for B in ([16] if smoke else [10_000]):
+    for B in ([16] if smoke else [10_000, 1_000_000] if large else [10_000]):
         q = (scene.start_q + np.random.default_rng(0).uniform(-0.2, 0.2, (B, scene.spec.nq))).astype(np.float32)
         q = jax.device_put(q)
         t, first = _best(lambda: world.observe(jax.random.key(1), q).y, repeats)
@@ -211,11 +214,11 @@ def bench_observe(smoke: bool, repeats: int):
     return dict(scene="wam_occlusion", noise_px=0.5, outlier_ratio=0.2), rows
 
 
-def bench_validity(smoke: bool, repeats: int):
+def bench_validity(smoke: bool, repeats: int, large: bool = False):
     from bench_validity import SPEC, make_inputs
     from vmrrt.model_free.validity import check_edges, check_points
 
-    B, Be, L = (64, 16, 4) if smoke else (100_000, 10_000, 16)
+    B, Be, L = (64, 16, 4) if smoke else (4_000_000, 400_000, 16) if large else (100_000, 10_000, 16)
     q, y, J, q_b = make_inputs(0, B)
     rows = []
     cells = {"check_points": (lambda: check_points(SPEC, q, y).valid, B),
@@ -229,17 +232,17 @@ def bench_validity(smoke: bool, repeats: int):
     return dict(missing_points=0.1), rows
 
 
-def bench_servo(smoke: bool, repeats: int):
+def bench_servo(smoke: bool, repeats: int, large: bool = False):
     from bench_servo import run
 
-    B, T = (2, 5) if smoke else (10_000, 300)
+    B, T = (2, 5) if smoke else (100_000 if large else 10_000, 300)
     rows = run([B], T, repeats, 0, FLAGSHIP)
     return dict(scene="wam_occlusion", noise_px=0.5, outlier_ratio=0.2, T=T), [dict(kernel="servo", **r) for r in rows]
 
 
 # ---- planner and cold start ------------------------------------------------------------------------
 
-def bench_planner(smoke: bool, repeats: int):
+def bench_planner(smoke: bool, repeats: int, large: bool = False):
     import vmrrt
 
     scene = vmrrt.load_scene(FLAGSHIP)
@@ -261,7 +264,7 @@ def bench_planner(smoke: bool, repeats: int):
     return dict(scene="wam_occlusion", outlier_ratio=0.2, noise_px=0.5, settings=repr(settings)), rows
 
 
-def bench_cold_start(smoke: bool, repeats: int):
+def bench_cold_start(smoke: bool, repeats: int, large: bool = False):
     import cold_start
 
     return cold_start.measure(scene_only=smoke)
@@ -286,7 +289,10 @@ def main(argv=None) -> dict:
                    help="fits: also time that commit's estimate_jacobians in the same run (benchmarks/baseline.py)")
     p.add_argument("--memories", type=int, nargs="+", default=None, help="fits: memory sizes (default 1e4 1e6)")
     p.add_argument("--tag", default="", help="suffix of the result file names")
+    p.add_argument("--large", action=argparse.BooleanOptionalAction, default=None,
+                   help="the one-H100 goals' sizes (default: on an accelerator, off on a CPU)")
     a = p.parse_args(argv)
+    large = (jax.default_backend() != "cpu") if a.large is None else a.large
     repeats = a.repeats or (1 if a.smoke else 3)
     device, count = results_io.device()
     print(f"device {device} x{count}, jax {jax.__version__}, {os.cpu_count()} CPUs, load average "
@@ -297,9 +303,9 @@ def main(argv=None) -> dict:
         begun = results_io.start()
         t0 = time.perf_counter()
         extra = dict(baseline=a.baseline, memories=a.memories) if name == "fits" else {}
-        settings, rows = BENCHES[name](a.smoke, repeats, **extra)
+        settings, rows = BENCHES[name](a.smoke, repeats, large=large, **extra)
         wall = time.perf_counter() - t0
-        settings = dict(settings, smoke=a.smoke, repeats=repeats, timing="min over repeats (wall), after a first call",
+        settings = dict(settings, smoke=a.smoke, large=large, repeats=repeats, timing="min over repeats (wall), after a first call",
                         benchmark_wall_s=wall)
         obj = results_io.result(name, settings, rows, begun)
         written[name] = results_io.write(os.path.join(a.out, f"{name}_{results_io.device_tag()}{'_smoke' if a.smoke else ''}{a.tag}.json"), obj)
