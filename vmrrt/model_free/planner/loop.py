@@ -220,10 +220,15 @@ def plan_step(spec: Spec, st: PlannerSettings):
     """``step(state, pvec, observer) -> state``: one round, then its exploration through the observer."""
     round_, absorb = make_round(spec, st), make_absorb(spec, st)
 
+    R = st.explore_per_round * (2 * spec.nq + 1)
+
     def step(s, pvec, observer):
         s = round_(s, pvec)
-        measure = lambda x: absorb(x, observer(x.explore_key, explore_rows(spec, st, x)), pvec)  # noqa: E731
-        return jax.lax.cond(s.req_n > 0, measure, lambda x: x, s)
+        # the observer runs only when the round asks (as in host mode); the cond's output is the readings
+        # alone, and absorbing none (req_n == 0) changes nothing, so the state never passes through a cond
+        y = jax.lax.cond(s.req_n > 0, lambda q: observer(s.explore_key, q).astype(jnp.float32),
+                         lambda q: jnp.full((R, spec.ny), jnp.nan, jnp.float32), explore_rows(spec, st, s))
+        return absorb(s, y, pvec)
 
     return step
 

@@ -114,8 +114,12 @@ def subtree(parent: jax.Array, n: jax.Array, i: jax.Array) -> jax.Array:
     return dead & (idx < n)
 
 
+RESOLVED = ("alive", "stats", "status", "path_q", "path_y", "path_J", "path_swapped", "path_n")  # what resolve changes
+
+
 def resolve(spec: Spec, state: PlannerState, th: Thresholds, L: int) -> PlannerState:
-    """The connected path of ``state.solution`` accepted (SOLVED, path stored) or its first failing edge cut."""
+    """The connected path of ``state.solution`` accepted (SOLVED, path stored) or its first failing edge cut;
+    it changes the fields ``RESOLVED`` only."""
     P = state.path_q.shape[0]
     tree, node, K, fits = path_nodes(state, P)
     q, y, J = state.tq[tree, node], state.ty[tree, node], state.tJ[tree, node]
@@ -141,4 +145,4 @@ def resolve(spec: Spec, state: PlannerState, th: Thresholds, L: int) -> PlannerS
                          path_n=jnp.where(accept, K, state.path_n).astype(jnp.int32))
 
 
-__all__ = ["resolve", "path_nodes", "consistent_jacobians", "first_failing_edge", "subtree", "ancestors"]
+__all__ = ["RESOLVED", "resolve", "path_nodes", "consistent_jacobians", "first_failing_edge", "subtree", "ancestors"]

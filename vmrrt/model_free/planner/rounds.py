@@ -172,7 +172,7 @@ def make_round(spec: Spec, st: PlannerSettings):
         s3 = s2.replace(label=label, stats=stats, reasons=reasons, key=key, explore_key=k_explore, rounds=rounds,
                         samples=samples.astype(jnp.int32), status=status, solution=jnp.where(found, sol, s.solution),
                         pend_q=pend_q, pend_w=pend_w, pend_n=pend_n, req_q=req_q, req_n=n_ch)
-        s3 = jax.lax.cond(found & ~overflow, lambda x: path_mod.resolve(spec, x, thresholds(p), st.L), lambda x: x, s3)
+        s3 = s3.cond_update(found & ~overflow, lambda x: path_mod.resolve(spec, x, thresholds(p), st.L), path_mod.RESOLVED)
         # -- budgets; an accepted path needs no exploration (a rejected one does: the trees grow on)
         running = s3.status == Status.RUNNING
         s3 = s3.replace(req_n=jnp.where(running, s3.req_n, 0).astype(jnp.int32))

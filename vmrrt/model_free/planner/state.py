@@ -149,6 +149,15 @@ class PlannerState:
     def capacity(self) -> int:
         return self.mq.shape[-2]
 
+    def cond_update(self, pred, fn, fields: tuple[str, ...]) -> "PlannerState":
+        """``fn(self)`` where ``pred``, else ``self``; ``fn`` may change only ``fields``.
+
+        A ``lax.cond`` whose output is those fields alone: a cond over the whole state copies all of
+        it (3 MB at the default capacities) through the untaken branch every round, and under ``vmap``
+        selects all of it."""
+        pick = lambda s: {f: getattr(s, f) for f in fields}  # noqa: E731
+        return self.replace(**jax.lax.cond(pred, lambda s: pick(fn(s)), pick, self))
+
     def search_view(self) -> tuple[jax.Array, jax.Array]:
         """``(tq, ty)`` for the nearest-node search: cut nodes far away in joint space and unread."""
         a = self.alive[..., None]
