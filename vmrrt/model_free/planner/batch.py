@@ -102,8 +102,11 @@ def _loop(spec: Spec, st: PlannerSettings, slots: PlannerState, pid, nxt, buf: P
 
     def body(c):
         slots, pid, nxt, buf = c
-        if S == 1:  # one slot: no vmap, so that the round's branches stay branches (vmap makes a select of each)
-            slots = jax.tree.map(lambda a: a[None], step(jax.tree.map(lambda a: a[0], slots)))
+        if S == 1:  # one slot: no vmap, so that the round's branches stay branches (vmap makes a select of each);
+            # and no cond over the state (it would copy all of it every round): the slot runs, as a finished plan
+            # is written out after the round it ended in; only a padding row (finished, never read back) may
+            # take one needless round
+            slots = jax.tree.map(lambda a: a[None], one(jax.tree.map(lambda a: a[0], slots), pvec, observer))
         else:
             slots = jax.vmap(step)(slots)
         c = (slots, pid, nxt, buf)
