@@ -38,6 +38,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from vmrrt.exported import exported_jit
 from vmrrt.model_free.compile_clock import TRACES
 from vmrrt.model_free.geometry import border_distance, delivered, signed_distance, smallest_singular_value
 from vmrrt.types import Reason, Spec
@@ -284,7 +285,7 @@ def _batched(kernel, *args):
     return jax.tree.map(lambda x: x.reshape((k * chunk,) + x.shape[2:])[:B], out)
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
+@exported_jit(static_argnums=(0,))
 def _check_points_jit(spec, q, y, J, th):
     TRACES["check_points"] += 1
     return _batched(lambda q, y, J: check_point(spec, q, y, J, th), q, y, J)

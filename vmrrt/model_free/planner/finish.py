@@ -20,12 +20,11 @@ Shapes: ``chunk`` paths, ``Kb`` waypoint slots, ``W`` the shortcut window.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vmrrt.exported import exported_jit
 from vmrrt.model_free.compile_clock import TRACES
 from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.smooth import BARRIER_POINTS, descent
@@ -103,7 +102,7 @@ def _thresholds(w) -> Thresholds:
     return Thresholds(w[0], w[1], w[2], jnp.int32(3))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
+@exported_jit(static_argnums=(0, 1))
 def _shortcut(spec: Spec, static: tuple, q, y, J, K, w):
     """Every path of the batch shortcut and compacted (its kept waypoints first): (q, y, J, K) per path."""
     TRACES["finish"] += 1
@@ -116,7 +115,7 @@ def _shortcut(spec: Spec, static: tuple, q, y, J, K, w):
     return jax.vmap(one)(q, y, J, K)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
+@exported_jit(static_argnums=(0, 1))
 def _smooth_check(spec: Spec, static: tuple, q, y, J, K, w):
     """Every path of the batch smoothed (when that passes) and checked: (q, y, fov, occ, valid, smoothed) per path."""
     TRACES["finish"] += 1

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vmrrt.exported import exported_jit
 from vmrrt.model_free.compile_clock import TRACES, compile_seconds
 from vmrrt.model_free.estimate import estimate_jacobians
 from vmrrt.model_free.memory import Memory
@@ -181,7 +182,7 @@ def initial_states(spec: Spec, problems, settings: PlannerSettings, chunk: int =
         path_swapped=full((P,), False, bool), path_n=full((), 0, np.int32))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
+@exported_jit(static_argnums=(0, 1))
 def _root_fits(spec: Spec, fit: tuple, mq, my, mv, count, ends_q, ends_y, key_data):
     """The robust fits (``fit``: k, estimator, n_subsets, n_iter, radius) at both roots of each problem:
     J (c, 2, ny, nq), y_pred (c, 2, ny)."""
@@ -233,7 +234,7 @@ def plan_step(spec: Spec, st: PlannerSettings):
     return step
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1), donate_argnums=2)
+@exported_jit(static_argnums=(0, 1), donate_argnums=(2,))
 def jit_plan(spec: Spec, st: PlannerSettings, s: PlannerState, pvec, observer) -> PlannerState:
     """The whole plan in one ``lax.while_loop``."""
     TRACES["plan"] += 1
