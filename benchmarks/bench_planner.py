@@ -68,6 +68,7 @@ def main(argv=None):
     ap.add_argument("--cold-rounds", type=int, default=0, help="with --batch: the cold (compiling) call plans the first "
                     "group's problems with this round budget (rounds are a value: the same programs compile) instead "
                     "of other seeds to the end; its time is then compilation and that many rounds")
+    ap.add_argument("--problems", type=int, default=0, help="with --batch: problems per plan_batch call (default 4 x the slots)")
     args = ap.parse_args(argv)
     overrides = _overrides(args.set, args.max_rounds)
     st = PlannerSettings(**overrides)
@@ -85,7 +86,8 @@ def main(argv=None):
         scene = vmrrt.load_scene(path)
         n_seeds = args.seeds if scene.name == "wam_occlusion" or args.variant_seeds is None else args.variant_seeds
         for outliers in args.outliers:
-            job = (path, outliers, args.noise, overrides, args.mode, args.batch, args.cold_rounds)
+            job = (path, outliers, args.noise, overrides, args.mode, args.batch, args.cold_rounds,
+                   args.problems or 4 * args.batch)
             if args.workers > 1:
                 shares = [(job, list(range(w, n_seeds, args.workers)), w, args.workers) for w in range(args.workers)]
                 with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
@@ -100,7 +102,8 @@ def main(argv=None):
             table.append(_row(scene.name, outliers, rows, cold_s, cold_compile_s))
             _print(table[-1])
             _write(args.tag, dict(device=device, jax=jax.__version__, commit=_commit(), load_average=os.getloadavg(),
-                                  mode=args.mode, batch=args.batch, cold_rounds=args.cold_rounds, settings=st.__dict__, summary=table,
+                                  mode=args.mode, batch=args.batch, cold_rounds=args.cold_rounds,
+                                  problems_per_call=args.problems or 4 * args.batch, settings=st.__dict__, summary=table,
                                   trials=trials))  # after every level: a cut-off run keeps its rows
     if args.variants > 1:  # the variants pooled per level
         for outliers in args.outliers:
@@ -175,7 +178,7 @@ def _plans(job, seeds, on_row=None) -> tuple[float, float, list[dict]]:
     that round budget (the same programs, each problem defined once).
 
     ``on_row(rows)`` is called with the rows so far after every plan (every batch)."""
-    path, outliers, noise, overrides, mode, batch, cold_rounds = job
+    path, outliers, noise, overrides, mode, batch, cold_rounds, per_call = job
     st = PlannerSettings(**overrides)
     scene = vmrrt.load_scene(path)
     observer = world_for(scene, noise, outliers).observer()
@@ -196,12 +199,12 @@ def _plans(job, seeds, on_row=None) -> tuple[float, float, list[dict]]:
 
     t = time.perf_counter()
     if batch and cold_rounds:
-        cold = many(list(seeds)[:4 * batch], st.replace(max_rounds=cold_rounds))[0]
+        cold = many(list(seeds)[:per_call], st.replace(max_rounds=cold_rounds))[0]
     else:
-        cold = many([10_000 + i for i in range(min(4 * batch, len(seeds)))])[0] if batch else one(10_000)  # a group's shape
+        cold = many([10_000 + i for i in range(min(per_call, len(seeds)))])[0] if batch else one(10_000)  # a group's shape
     cold_s = time.perf_counter() - t
     rows, seeds = [], list(seeds)
-    groups = [seeds[i:i + 4 * batch] for i in range(0, len(seeds), 4 * batch)] if batch else [[s] for s in seeds]
+    groups = [seeds[i:i + per_call] for i in range(0, len(seeds), per_call)] if batch else [[s] for s in seeds]
     for g, group in enumerate(groups):
         plans = many(group) if batch else [one(group[0])]
         for seed, p in zip(group, plans):
