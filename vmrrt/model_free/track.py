@@ -27,6 +27,7 @@ References:
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 MAD_NORMAL = 0.6744897501960817  # Φ⁻¹(3/4): median |x| of a standard normal
@@ -57,10 +58,37 @@ def noise_scale(window, min_samples: int):
     Returns:
       σ̂, px                                                                      ()
     """
-    a = window.reshape(-1)
+    a = jnp.abs(window.reshape(-1).astype(jnp.float32))
     n = jnp.sum(jnp.isfinite(a))
-    med = jnp.nanmedian(jnp.where(n > 0, a, 0.0))
+    med = nan_median_nonneg(a)
     return jnp.where(n >= min_samples, med / (MAD_NORMAL * jnp.sqrt(SECOND_DIFF_VAR)), 0.0).astype(window.dtype)
+
+
+def nan_median_nonneg(a):
+    """``jnp.nanmedian`` of non-negative float32 values ``a`` (N,) (NaN: absent; 0 when all are), without a sort.
+
+    A non-negative float's bits, read as an int32, order as the floats do, so the k-th smallest value is
+    found bit by bit from the top: 31 counting passes over ``a``, elementwise and vectorised (a sort of a
+    few hundred values per rollout and step was three quarters of the servo's time on XLA's CPU). For an
+    even count the two middle values are averaged as ``nanmedian`` does."""
+    finite = jnp.isfinite(a)
+    n = jnp.sum(finite)
+    bits = jnp.where(finite, jax.lax.bitcast_convert_type(a, jnp.int32), jnp.int32(0x7F800000))  # NaN above all
+
+    def kth(k):  # the bits of the k-th smallest (0-based) of the finite values
+        def bit(i, prefix):
+            cand = prefix | (jnp.int32(1) << (30 - i))
+            return jnp.where(jnp.sum(bits < cand) <= k, cand, prefix)
+
+        return jax.lax.fori_loop(0, 31, bit, jnp.int32(0))
+
+    lo_bits = kth(jnp.maximum((n - 1) // 2, 0))
+    lo = jax.lax.bitcast_convert_type(lo_bits, jnp.float32)
+    # the upper middle value: lo again where enough values equal it, else the smallest value above it
+    above = jnp.min(jnp.where(bits > lo_bits, bits, jnp.int32(0x7F800000)))
+    hi_bits = jnp.where(jnp.sum(bits <= lo_bits) > n // 2, lo_bits, above)
+    hi = jax.lax.bitcast_convert_type(hi_bits, jnp.float32)
+    return jnp.where(n > 0, lo * 0.5 + hi * 0.5, 0.0)
 
 
 def predict(x, P, q_a, Jp, q, model_error: float):
@@ -102,4 +130,4 @@ def correct(x_pred, P_pred, y, trusted, noise_var, memory: float):
     return x, P
 
 
-__all__ = ["MAD_NORMAL", "SECOND_DIFF_VAR", "correct", "noise_scale", "predict", "second_difference"]
+__all__ = ["MAD_NORMAL", "SECOND_DIFF_VAR", "correct", "nan_median_nonneg", "noise_scale", "predict", "second_difference"]
