@@ -5,6 +5,7 @@ The statistical tests over seeded problems (success rates, dense ground-truth re
 outlier levels, least squares) live in test_planner_stats.py.
 """
 
+import dataclasses
 import os
 import warnings
 
@@ -19,7 +20,7 @@ from vmrrt.model_free.memory import Memory
 from vmrrt.model_free.planner import Plan, PlannerSettings, define, loop, plan_with
 from vmrrt.model_free.planner.path import path_nodes
 from vmrrt.model_free.planner.proposals import argmin_filled
-from vmrrt.model_free.planner.state import CUT_Q, Stat, Status
+from vmrrt.model_free.planner.state import CUT_Q, PlannerState, Stat, Status
 from vmrrt.model_free.teach import teach_consensus
 from vmrrt.model_free.planner.finish import finish_paths
 from vmrrt.model_free.planner.smooth import path_length
@@ -488,3 +489,16 @@ def test_a_measurement_budget_below_the_definition_is_refused_before_the_prefill
     with pytest.raises(ValueError, match=r"prefill 216\), more than settings.max_measurements=100"):
         define(jax.random.key(0), counting, PIN_SPEC, start, goal, st)
     assert len(calls) == 1, calls  # teaching only: no prefill reading was taken
+
+
+
+def test_cond_update_equals_a_full_cond_and_refuses_a_change_outside_its_fields():
+    s = PlannerState(**{f.name: jnp.full((3,), i, jnp.int32) for i, f in enumerate(dataclasses.fields(PlannerState))})
+    fn = lambda x: x.replace(status=x.status + 1, path_n=x.path_n * 3)  # noqa: E731
+    for pred in (True, False):
+        got = jax.jit(lambda x: x.cond_update(jnp.bool_(pred), fn, ("status", "path_n")))(s)
+        want = jax.lax.cond(pred, fn, lambda x: x, s)
+        for f in dataclasses.fields(PlannerState):
+            np.testing.assert_array_equal(getattr(got, f.name), getattr(want, f.name), err_msg=f.name)
+    with pytest.raises(ValueError, match="path_n"):  # a change the cond would drop
+        s.cond_update(jnp.bool_(True), fn, ("status",))

@@ -154,9 +154,18 @@ class PlannerState:
 
         A ``lax.cond`` whose output is those fields alone: a cond over the whole state copies all of
         it (3 MB at the default capacities) through the untaken branch every round, and under ``vmap``
-        selects all of it."""
+        selects all of it. A field outside ``fields`` that ``fn`` changes would be lost: ValueError (at
+        trace time) names it."""
         pick = lambda s: {f: getattr(s, f) for f in fields}  # noqa: E731
-        return self.replace(**jax.lax.cond(pred, lambda s: pick(fn(s)), pick, self))
+
+        def taken(s):
+            out = fn(s)
+            lost = [f.name for f in dataclasses.fields(out) if f.name not in fields and getattr(out, f.name) is not getattr(s, f.name)]
+            if lost:
+                raise ValueError(f"cond_update: the function changes {lost}, which are not among the fields {fields}")
+            return pick(out)
+
+        return self.replace(**jax.lax.cond(pred, taken, pick, self))
 
     def search_view(self) -> tuple[jax.Array, jax.Array]:
         """``(tq, ty)`` for the nearest-node search: cut nodes far away in joint space and unread."""
