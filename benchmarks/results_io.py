@@ -15,6 +15,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import re
 import subprocess
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -60,7 +61,11 @@ def device_tag() -> str:
     import jax
 
     dev = jax.devices()[0]
-    return "cpu" if dev.platform == "cpu" else getattr(dev, "device_kind", dev.platform).split()[-1].lower()
+    if dev.platform == "cpu":
+        return "cpu"
+    kind = getattr(dev, "device_kind", "") or dev.platform  # "NVIDIA H100 80GB HBM3" -> "h100"
+    model = re.search(r"\b[A-Z]{1,2}\d{2,4}[A-Z]?\b", kind)
+    return (model.group(0) if model else kind.split()[-1]).lower()
 
 
 def start() -> dict:
