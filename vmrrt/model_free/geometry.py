@@ -80,18 +80,20 @@ def border_distance(points, image_size: tuple[int, int]):
     return xp.minimum(xp.minimum(points[..., 0], w - points[..., 0]), xp.minimum(points[..., 1], h - points[..., 1]))
 
 
-def _unit(d: jax.Array, ok: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Rows of d (k, 2) scaled to unit length, and ok (k,) cleared where d is ~0."""
-    sq = jnp.sum(d * d, axis=-1)
-    ok = ok & (sq > _EPS)
-    return d / jnp.sqrt(jnp.where(ok, sq, 1.0))[:, None], ok
-
-
 def _pair_normals(p: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Unit normals of all point pairs of p (n, 2) and their validity: (npairs, 2), (npairs,)."""
+    """Normals (not unit) of all point pairs of p (n, 2), and their validity: (npairs, 2), (npairs,)."""
     i, j = _pairs(p.shape[0])
-    d, ok = _unit(p[j] - p[i], mask[i] & mask[j])
-    return jnp.stack([-d[:, 1], d[:, 0]], axis=-1), ok
+    d = p[j] - p[i]
+    return jnp.stack([-d[:, 1], d[:, 0]], axis=-1), mask[i] & mask[j]
+
+
+def _axis_gaps(gap: jax.Array, axes: jax.Array, ok: jax.Array) -> jax.Array:
+    """Gaps measured along axes that are not unit, (k,), as distances: ``gap / |axis|``; -inf where not
+    ``ok`` or the axis is ~0. One rsqrt per axis, after the projections, instead of normalising the axes
+    first (1.2x the whole ``signed_distance`` on this CPU: no divisions before the projections)."""
+    sq = jnp.sum(axes * axes, axis=-1)
+    ok = ok & (sq > _EPS)
+    return jnp.where(ok, gap * jax.lax.rsqrt(jnp.where(ok, sq, 1.0)), -jnp.inf), ok
 
 
 def signed_distance(
@@ -139,13 +141,12 @@ def signed_distance(
 
     na, oka = _pair_normals(a, am)
     nb, okb = _pair_normals(b, bm)
-    normals, ok_n = jnp.concatenate([na, nb]), jnp.concatenate([oka, okb])
+    normals = jnp.concatenate([na, nb])
     a_lo, a_hi, b_lo, b_hi = extent(normals)
-    gap_n = jnp.where(ok_n, jnp.maximum(a_lo - b_hi, b_lo - a_hi), -big)  # both signs of each normal
-    diff = (a[:, None, :] - b[None, :, :]).reshape(-1, 2)
-    dirs, ok_d = _unit(diff, (am[:, None] & bm[None, :]).reshape(-1))
+    gap_n, ok_n = _axis_gaps(jnp.maximum(a_lo - b_hi, b_lo - a_hi), normals, jnp.concatenate([oka, okb]))  # both signs
+    dirs = (a[:, None, :] - b[None, :, :]).reshape(-1, 2)
     a_lo, _, _, b_hi = extent(dirs)
-    gap_d = jnp.where(ok_d, a_lo - b_hi, -big)
+    gap_d, ok_d = _axis_gaps(a_lo - b_hi, dirs, (am[:, None] & bm[None, :]).reshape(-1))
     sd = jnp.maximum(jnp.max(gap_n, initial=-big), jnp.max(gap_d, initial=-big))
     # No valid axis at all: every delivered point of a coincides with every one of b.
     sd = jnp.where(jnp.any(ok_n) | jnp.any(ok_d), sd, 0.0)
