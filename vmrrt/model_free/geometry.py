@@ -277,18 +277,24 @@ def smallest_singular_value(J: jax.Array, sweeps: int = JACOBI_SWEEPS) -> jax.Ar
     """
     J = J if J.shape[0] >= J.shape[1] else J.T  # columns <= rows: n singular values
     cols = [J[:, i] for i in range(J.shape[1])]
-    for _ in range(sweeps):
-        for p, q in itertools.combinations(range(len(cols)), 2):
-            a, b, g = cols[p] @ cols[p], cols[q] @ cols[q], cols[p] @ cols[q]
-            skip = jnp.abs(g) <= 1e-7 * jnp.sqrt(a * b) + 1e-30  # orthogonal to float32 precision, or zero
-            zeta = (b - a) / (2.0 * jnp.where(skip, 1.0, g))
-            t = jnp.where(skip, 0.0, jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta)))
-            c = jax.lax.rsqrt(1.0 + t * t)
-            s, cp, cq = c * t, cols[p], cols[q]
-            # Written as c*cp - s*cq (not c*(cp - t*cq)): XLA CPU fuses this form 10x better.
-            cols[p], cols[q] = c * cp - s * cq, s * cp + c * cq
+    cols = jax.lax.fori_loop(0, sweeps, lambda _, cols: _jacobi_sweep(cols), cols)
     sq = jnp.min(jnp.stack([x @ x for x in cols]))
     return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+
+def _jacobi_sweep(cols: list) -> list:
+    """One sweep of one-sided Jacobi rotations over all column pairs of ``cols`` (n columns (m,))."""
+    cols = list(cols)
+    for p, q in itertools.combinations(range(len(cols)), 2):
+        a, b, g = cols[p] @ cols[p], cols[q] @ cols[q], cols[p] @ cols[q]
+        skip = jnp.abs(g) <= 1e-7 * jnp.sqrt(a * b) + 1e-30  # orthogonal to float32 precision, or zero
+        zeta = (b - a) / (2.0 * jnp.where(skip, 1.0, g))
+        t = jnp.where(skip, 0.0, jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta)))
+        c = jax.lax.rsqrt(1.0 + t * t)
+        s, cp, cq = c * t, cols[p], cols[q]
+        # Written as c*cp - s*cq (not c*(cp - t*cq)): XLA CPU fuses this form 10x better.
+        cols[p], cols[q] = c * cp - s * cq, s * cp + c * cq
+    return cols
 
 
 __all__ = ["delivered", "signed_distance", "convex_hull", "polygon_area", "smallest_singular_value"]
