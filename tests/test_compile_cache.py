@@ -1,6 +1,6 @@
 """The persistent compilation cache (``vmrrt.compile_cache``): a second process loads every program a
 first one compiled, ``VMRRT_CACHE_DIR`` moves the cache, ``VMRRT_CACHE_DIR=`` turns it off, and the test
-process itself uses its session's fresh folder. Each case runs fresh Python processes with the cache in a
+process itself uses its session's fresh folder; ``prune`` keeps the folder under ``VMRRT_CACHE_MAX_MB``. Each case runs fresh Python processes with the cache in a
 temporary folder (the user's cache is never touched). The program is small on purpose (a robust-fit call
 and a validity check on a tiny memory, a few seconds to compile); ``benchmarks/cold_start.py`` measures
 the same on the flagship plan of ``vmrrt plan``."""
@@ -10,6 +10,9 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
+
+import pytest
 
 from vmrrt import compile_cache
 from vmrrt.app.executors import compilation_cache_dir
@@ -76,3 +79,43 @@ def test_default_folder_and_empty_value_turns_it_off(tmp_path):
         assert off["dir"] == "None" and off["hits"] == 0 and off["compiles"] == default["compiles"]
         assert off["J"] == default["J"]
     assert not off_home.exists()  # nothing written anywhere under the default place
+
+
+def _aged(path, size, age_s):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"x" * size)
+    t = time.time() - age_s
+    os.utime(path, (t, t))
+    return path
+
+
+def test_prune_deletes_the_least_recently_used_files_beyond_the_bound(tmp_path):
+    old = _aged(tmp_path / "jit_a-cache", 400, 300)
+    older_exported = _aged(tmp_path / "exported" / "plan-1.bin", 300, 400)
+    new = _aged(tmp_path / "jit_b-cache", 500, 10)
+    newest_exported = _aged(tmp_path / "exported" / "plan-2.bin", 200, 1)
+    assert compile_cache.prune(tmp_path, 1000) == 700  # 1400 bytes: the two oldest go, oldest first
+    assert not old.exists() and not older_exported.exists() and new.exists() and newest_exported.exists()
+    assert compile_cache.prune(tmp_path, 1000) == 0  # within the bound: nothing more
+    assert compile_cache.prune(tmp_path, 0) == 700 and not any(p.is_file() for p in tmp_path.rglob("*"))
+
+
+def test_enable_prunes_its_folder_to_the_bound_and_names_a_bad_bound(tmp_path, monkeypatch):
+    session = compile_cache.cache_dir()
+    folder = tmp_path / "cache"
+    stale = _aged(folder / "jit_old-cache", 3 * 2**20, 3600)
+    fresh = _aged(folder / "jit_new-cache", 2**20, 1)
+    monkeypatch.setenv(compile_cache.MAX_ENV, "2")
+    try:
+        assert compile_cache.enable(folder) == folder
+        assert fresh.exists() and not stale.exists()
+        monkeypatch.setenv(compile_cache.MAX_ENV, "lots")
+        with pytest.raises(ValueError, match="VMRRT_CACHE_MAX_MB must be a size in MiB, got 'lots'"):
+            compile_cache.max_bytes()
+        monkeypatch.setenv(compile_cache.MAX_ENV, "-1")
+        with pytest.raises(ValueError, match=">= 0"):
+            compile_cache.max_bytes()
+    finally:
+        monkeypatch.delenv(compile_cache.MAX_ENV)
+        compile_cache.enable(session)
+    assert compile_cache.cache_dir() == session

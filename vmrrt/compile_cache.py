@@ -8,6 +8,9 @@ lives, for this process and for the sweep workers it starts (``vmrrt.app.executo
   VMRRT_CACHE_DIR=PATH    PATH
   VMRRT_CACHE_DIR=        off (nothing read or written)
 
+  VMRRT_CACHE_MAX_MB=N    the folder's size bound in MiB (default 2048): when a process turns the cache on,
+                          the least recently used files beyond it are deleted (``prune``)
+
 Unset, a cache folder the user already gave JAX (``JAX_COMPILATION_CACHE_DIR``) is kept. Every
 program is written, however short its compile (JAX's default skips those under a second, and a
 plan compiles dozens of them). The test suite points ``VMRRT_CACHE_DIR`` at a fresh folder per
@@ -27,6 +30,8 @@ import jax
 from jax import monitoring
 
 ENV = "VMRRT_CACHE_DIR"
+MAX_ENV = "VMRRT_CACHE_MAX_MB"
+DEFAULT_MAX_MB = 2048
 _HIT = "/jax/compilation_cache/cache_hits"
 _hits = [0]
 
@@ -48,9 +53,10 @@ def configured_dir() -> pathlib.Path | None:
 def enable(path: str | os.PathLike | None = ..., ) -> pathlib.Path | None:
     """Points JAX's persistent cache at ``path`` (default: ``configured_dir()``), or turns it off
     (``path=None``); returns the folder in use, None when off. Safe to call again with another folder."""
+    ours = True  # a folder vmrrt owns, pruned to its bound; not a folder the user gave JAX
     if path is ...:
         if ENV not in os.environ and jax.config.jax_compilation_cache_dir:
-            path = jax.config.jax_compilation_cache_dir  # the user's own JAX setting
+            path, ours = jax.config.jax_compilation_cache_dir, False  # the user's own JAX setting
         else:
             path = configured_dir()
     if path is not None:
@@ -61,10 +67,48 @@ def enable(path: str | os.PathLike | None = ..., ) -> pathlib.Path | None:
     if path is None:
         jax.config.update("jax_enable_compilation_cache", False)
         return None
+    if ours:
+        prune(path, max_bytes())
     jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
+
+
+def max_bytes() -> int:
+    """The cache folder's size bound, bytes, from ``VMRRT_CACHE_MAX_MB`` (default ``DEFAULT_MAX_MB``)."""
+    value = os.environ.get(MAX_ENV, "").strip() or str(DEFAULT_MAX_MB)
+    try:
+        mb = float(value)
+    except ValueError:
+        raise ValueError(f"{MAX_ENV} must be a size in MiB, got {value!r}") from None
+    if not mb >= 0:
+        raise ValueError(f"{MAX_ENV} must be a size in MiB >= 0, got {value!r}")
+    return int(mb * 2**20)
+
+
+def prune(path: str | os.PathLike, limit: int) -> int:
+    """Deletes the least recently used files under ``path`` (latest of access and modification time, oldest
+    first) until the files left hold at most ``limit`` bytes; returns the bytes freed. A file another process
+    deletes or reads meanwhile is skipped; a program whose file is gone is compiled (or traced) again."""
+    files = []
+    for f in pathlib.Path(path).rglob("*"):
+        try:
+            st = f.stat()
+        except OSError:
+            continue
+        if f.is_file():
+            files.append((max(st.st_atime, st.st_mtime), st.st_size, f))
+    total, freed = sum(size for _, size, _ in files), 0
+    for _, size, f in sorted(files, key=lambda t: t[0]):
+        if total - freed <= limit:
+            break
+        try:
+            f.unlink()
+            freed += size
+        except OSError:
+            pass
+    return freed
 
 
 def cache_dir() -> pathlib.Path | None:
@@ -93,4 +137,5 @@ def _listener(event: str, **_) -> None:
 
 monitoring.register_event_listener(_listener)
 
-__all__ = ["ENV", "cache_dir", "cache_hits", "configured_dir", "default_dir", "enable"]
+__all__ = ["DEFAULT_MAX_MB", "ENV", "MAX_ENV", "cache_dir", "cache_hits", "configured_dir", "default_dir", "enable",
+           "max_bytes", "prune"]

@@ -9,7 +9,8 @@ compiles it (a persistent-cache hit) without running the function's Python.
 
 A program's file name hashes everything it depends on: the function's name, its static arguments,
 the pytree structure, shapes and dtypes of the others, the JAX version, the backend and device
-kind, and the source of every ``vmrrt`` module (an edit makes new files; old ones are never read).
+kind, and the source of every ``vmrrt`` module (an edit makes new files; old ones are never read again, and
+``compile_cache.prune`` deletes the least recently used once the cache folder outgrows its bound).
 With the cache off (``VMRRT_CACHE_DIR=``) it is plain ``jax.jit``. Calls whose arguments it cannot
 describe (a leaf that is not an array) also go to plain ``jax.jit``.
 """
@@ -127,6 +128,8 @@ def _load_or_export(path: pathlib.Path, fun, args, dynamic, trees, leaves, donat
         blob = path.with_suffix(".bin").read_bytes()
         out_tree = pickle.loads(path.with_suffix(".tree").read_bytes())
         exp = jax.export.deserialize(blob)
+        for f in (path.with_suffix(".bin"), path.with_suffix(".tree")):
+            os.utime(f)  # used now: ``compile_cache.prune`` deletes the least recently used files first
     except Exception:  # noqa: BLE001 - missing, half-written by an older vmrrt, damaged: traced again
         exp = None
     if exp is None:
