@@ -459,16 +459,21 @@ def rollout(observer: Observer, spec: Spec, settings: ServoSettings, horizon: in
     state = state.replace(wp=jnp.minimum(1, n_wp - 1).astype(jnp.int32))
     first = jnp.full((), -1, jnp.int32)
 
+    def read(t, q):  # the reading of step t at q
+        return observer(jax.random.fold_in(key, t), q[None])[0]
+
+    # The reading of the next step is taken at the end of a step and carried: a loop-carried buffer, so the
+    # camera runs once per step. Read and used within one step, XLA fused the camera (noise included,
+    # hundreds of elementwise ops) into each of the step's consumers of the reading and ran it 5-6 times.
     def body(carry, t):
-        state, first = carry
-        y = observer(jax.random.fold_in(key, t), state.q[None])[0]
+        state, first, y = carry
         q = state.q
         new, (s, trusted, wp, e_max, noise, done) = step(settings, spec, plan_s, plan_J, n_wp, state, y, plan_q)
         first = jnp.where((first < 0) & ~done & (jnp.sum(trusted) < settings.min_points), t, first)
         out = (q, s, trusted, wp, e_max, noise, done) if record else None
-        return (new, first), out
+        return (new, first, read(t + 1, new.q)), out
 
-    (state, first), out = jax.lax.scan(body, (state, first), jnp.arange(horizon))
+    (state, first, _), out = jax.lax.scan(body, (state, first, read(0, state.q)), jnp.arange(horizon))
     trace = None
     if record:
         q, s, trusted, wp, e_max, noise, done = out
