@@ -78,7 +78,8 @@ def main(argv=None):
 
         tmp = tempfile.mkdtemp()
         scenes += [generate(v, tmp)[0].path for v in range(args.variants)]
-    device = f"{jax.devices()[0].device_kind} ({jax.default_backend()}), {os.cpu_count()} CPU cores, {platform.processor() or platform.machine()}"
+    device = (f"{jax.devices()[0].device_kind} ({jax.default_backend()}) x{jax.local_device_count()}, {os.cpu_count()} CPU cores, "
+              f"{platform.processor() or platform.machine()}")
     if args.workers > 1:
         device += f"; {args.workers} worker processes, each pinned to {max(1, os.cpu_count() // args.workers)} cores"
     trials, table = [], []

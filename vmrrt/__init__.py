@@ -5,7 +5,8 @@ planner, servo) sees only an observer ``(key, q) -> y`` and the model-free ``Spe
 (``World``, ``load_scene``, ``scenegen``, grading) simulates the camera and grades results.
 ``vmrrt.app`` joins them (``plan`` on a scene, ``run``, ``sweep`` into an OMPL benchmark database,
 ``report``, the CLI, the demo). Importing vmrrt turns on JAX's persistent compilation cache
-(``vmrrt.compile_cache``: ``VMRRT_CACHE_DIR`` moves it, ``VMRRT_CACHE_DIR=`` turns it off).
+(``vmrrt.compile_cache``: ``VMRRT_CACHE_DIR`` moves it, ``VMRRT_CACHE_DIR=`` turns it off), and, imported
+before JAX, asks for one JAX device per CPU core (``vmrrt.cpu_devices``: ``VMRRT_CPU_DEVICES=1`` keeps one).
 """
 
 import ctypes.util as _ctypes_util
@@ -14,6 +15,12 @@ import os as _os
 # MuJoCo picks its OpenGL platform when it loads: default to EGL (software on CPU machines) for
 # offscreen rendering where an EGL library exists; elsewhere leave rendering off.
 _os.environ.setdefault("MUJOCO_GL", "egl" if _ctypes_util.find_library("EGL") else "disabled")
+
+# One JAX device per CPU core, asked for before JAX starts (vmrrt.cpu_devices: VMRRT_CPU_DEVICES=1 keeps one),
+# so that a batch of plans runs on every core.
+from vmrrt import cpu_devices as _cpu_devices
+
+_cpu_devices.configure()
 
 # JAX's persistent compilation cache, on before anything compiles, so a second process loads what
 # the first compiled.

@@ -1,8 +1,8 @@
 """Many plans in one compiled loop: the round ``vmap``-ed over plan slots, finished slots refilled.
 
-``S`` slots (a power of two, at most ``max_slots``: by default ``CPU_SLOTS`` on a CPU, where more
-slots only queue on its cores and turn the round's branches into selects, and ``ACCELERATOR_SLOTS``
-elsewhere) hold one plan each; one slot runs without ``vmap``, so its branches stay branches. One compiled call runs
+``S`` slots (a power of two, at most ``max_slots``: by default ``CPU_SLOTS`` per device on a CPU,
+which vmrrt splits into one JAX device per core (``vmrrt.cpu_devices``), since more slots on a device
+only queue on its cores and turn the round's branches into selects; ``ACCELERATOR_SLOTS`` elsewhere) hold one plan each; one slot runs without ``vmap``, so its branches stay branches. One compiled call runs
 rounds of every running slot (a finished slot keeps its state) until every problem has finished:
 the problems' initial states wait in one device buffer, and after a round the finished slots write
 their final states into their problems' rows of it and take the next waiting problems (as batched
@@ -36,14 +36,18 @@ from vmrrt.model_free.planner.settings import PlannerSettings
 from vmrrt.model_free.planner.state import PlannerState, Status
 from vmrrt.types import Spec, as_pytree
 
-CPU_SLOTS, ACCELERATOR_SLOTS = 1, 1024  # CPU, flagship at 20 %: 1.00 and 0.99 plans/s in 1 and 8 slots (16 seeds)
+CPU_SLOTS, ACCELERATOR_SLOTS = 1, 1024  # CPU (per device), flagship at 20 %: 1.00 and 0.99 plans/s in 1 and 8 slots (16 seeds)
 REFILL = 64  # finished slots written out and refilled per round at most (more wait a round)
 NARROW = 32  # a batch of S slots narrows to S / NARROW slots for its last plans (at least one)
 AXIS = "plans"  # the mesh axis of the slots
 
 
 def default_slots() -> int:
-    return CPU_SLOTS if jax.default_backend() == "cpu" else ACCELERATOR_SLOTS
+    """Slots of a batch when the caller names none: on a CPU ``CPU_SLOTS`` a device (one JAX device per core,
+    ``vmrrt.cpu_devices``, so every core plans), on an accelerator ``ACCELERATOR_SLOTS``."""
+    if jax.default_backend() == "cpu":
+        return CPU_SLOTS * (1 << (jax.local_device_count().bit_length() - 1))
+    return ACCELERATOR_SLOTS
 
 
 def slot_count(n: int, max_slots: int | None = None) -> int:
