@@ -28,10 +28,10 @@ import subprocess
 import tempfile
 import time
 
-import jax
-import numpy as np
+import vmrrt  # before JAX: one JAX device per CPU core (vmrrt.cpu_devices), as the vmrrt command has them
 
-import vmrrt
+import jax  # noqa: E402, I001
+import numpy as np  # noqa: E402
 from vmrrt.app.simulate import plan_problem
 from vmrrt.app.worlds import world_for
 from vmrrt.model_free.planner import PlannerSettings, plan_batch_with, plan_with
