@@ -82,6 +82,8 @@ def main(argv=None):
               f"{platform.processor() or platform.machine()}")
     if args.workers > 1:
         device += f"; {args.workers} worker processes, each pinned to {max(1, os.cpu_count() // args.workers)} cores"
+        # the spawned workers import vmrrt before they are pinned: one JAX device per core of their share
+        os.environ["VMRRT_CPU_DEVICES"] = str(max(1, (os.cpu_count() or 1) // args.workers))
     trials, table = [], []
     for path in scenes:
         scene = vmrrt.load_scene(path)

@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
-# The GPU rows of the README, in two device calls of under 10 minutes each (from the repository root):
+# The GPU rows of the README, in three device calls of under 10 minutes each (from the repository root):
 #
-#   bash benchmarks/gpu.sh planner   # single plans, batches of 16 / 256 / 1024, a batch round's profile
+#   bash benchmarks/gpu.sh planner   # single plans, a batch of 1024
+#   bash benchmarks/gpu.sh batches   # batches of 256 and 16, a 1024-slot round's profile
 #   bash benchmarks/gpu.sh kernels   # fits, kNN, observe, check_points, servo at the one-H100 sizes; cold start
+#
+# Each batch size compiles its own programs (about 100 s on an H200 at fe82b8e), hence the limits below.
 #
 # VMRRT_COMMIT names the commit that runs (the device's copy has no git); result files are copied to $OUT
 # after every step, so a call cut off at its time limit keeps what finished.
 set -u
-part=${1:?"planner or kernels"}
+part=${1:?"planner, batches or kernels"}
 commit=${VMRRT_COMMIT:?"set VMRRT_COMMIT to the commit that runs"}
 c=${commit:0:7}
 gpu=$(python -c "import sys; sys.path.insert(0, 'benchmarks'); import results_io; print(results_io.device_tag())")
@@ -23,18 +26,20 @@ step() {  # step SECONDS SCRIPT ARGS...: one benchmark under a time limit, its f
 }
 case $part in
   planner)
-    step 150 benchmarks/bench_planner.py --seeds 30 --outliers 0 0.2 --tag "${gpu}_device_$c"
-    step 200 benchmarks/bench_planner.py --batch 1024 --problems 1024 --seeds 1024 --outliers 0.2 --cold-rounds 2 \
+    step 200 benchmarks/bench_planner.py --seeds 30 --outliers 0 0.2 --tag "${gpu}_device_$c"
+    step 300 benchmarks/bench_planner.py --batch 1024 --problems 1024 --seeds 1024 --outliers 0.2 --cold-rounds 2 \
       --tag "${gpu}_batch1024_$c"
-    step 100 benchmarks/bench_planner.py --batch 256 --problems 256 --seeds 512 --outliers 0.2 --cold-rounds 2 \
+    ;;
+  batches)
+    step 220 benchmarks/bench_planner.py --batch 256 --problems 256 --seeds 512 --outliers 0.2 --cold-rounds 2 \
       --tag "${gpu}_batch256_$c"
-    step 60 benchmarks/bench_planner.py --batch 16 --problems 16 --seeds 64 --outliers 0.2 --cold-rounds 2 \
+    step 160 benchmarks/bench_planner.py --batch 16 --problems 16 --seeds 64 --outliers 0.2 --cold-rounds 2 \
       --tag "${gpu}_batch16_$c"
-    step 80 benchmarks/profile_round.py --slots 1024 --rounds 5 --out "$out/profile_round_${gpu}_slots1024_$c.json"
+    step 180 benchmarks/profile_round.py --slots 1024 --rounds 5 --out "$out/profile_round_${gpu}_slots1024_$c.json"
     ;;
   kernels)
     step 400 benchmarks/run.py --large --only fits knn observe validity servo --out "$out" --tag "_$c"
     step 180 benchmarks/run.py --only cold_start --out "$out" --tag "_$c"
     ;;
-  *) echo "unknown part $part (planner or kernels)" >&2; exit 2 ;;
+  *) echo "unknown part $part (planner, batches or kernels)" >&2; exit 2 ;;
 esac
