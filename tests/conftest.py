@@ -14,6 +14,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's offscreen renderer; must b
 if "PYTEST_XDIST_WORKER" not in os.environ or "VMRRT_CACHE_DIR" not in os.environ:
     os.environ["VMRRT_CACHE_DIR"] = tempfile.mkdtemp(prefix="vmrrt-test-jax-cache-")
     atexit.register(shutil.rmtree, os.environ["VMRRT_CACHE_DIR"], ignore_errors=True)
+# The test processes import JAX first, so they keep one CPU device (vmrrt.cpu_devices leaves XLA alone); the
+# processes they start (the vmrrt command, sweep workers) are given the same count, so that their rows and
+# plans equal the in-process ones. tests/test_cpu_devices.py tests the default, one device per core.
+os.environ.setdefault("VMRRT_CPU_DEVICES", "1")
 
 import jax
 import numpy as np

@@ -127,9 +127,11 @@ def test_rerun_skips_everything(reference):
 
 
 @pytest.mark.parametrize("executor", ["process", "ray"])
-def test_executors_give_the_same_rows(reference, tmp_path, executor):
+def test_executors_give_the_same_rows(reference, tmp_path, executor, monkeypatch):
     spec, _, rows = reference
     db = tmp_path / f"{executor}.db"
+    # left to themselves the workers would ask for one JAX device per core; they take this process's count
+    monkeypatch.delenv("VMRRT_CPU_DEVICES", raising=False)
     s = sweep(str(spec), str(db), executor=executor, workers=2, progress=None)
     assert s.ran == 6
     with Database(db) as store:

@@ -9,17 +9,21 @@ group's rows as it finishes, so rows are the same on every executor (timing fiel
 
 Workers outside this process use the driver's persistent compilation cache (``vmrrt.compile_cache``:
 the folder of ``VMRRT_CACHE_DIR``, or none where the driver has it off), so a kernel compiled by one
-worker, or by an earlier sweep, is loaded, not compiled again.
+worker, or by an earlier sweep, is loaded, not compiled again; and the driver's count of JAX CPU devices
+(``vmrrt.cpu_devices``), so that their rows (the ``device`` column among them) are the driver's.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-from vmrrt import compile_cache
+import jax
+
+from vmrrt import compile_cache, cpu_devices
 from vmrrt.app.trials import run_group
 
 EXECUTORS = ("local", "process", "ray")
@@ -31,6 +35,26 @@ def compilation_cache_dir() -> str | None:
     """The folder of this process's persistent compilation cache (``vmrrt.compile_cache``), None when off."""
     path = compile_cache.cache_dir()
     return None if path is None else str(path)
+
+
+def cpu_device_count() -> int:
+    """This process's JAX CPU devices (``vmrrt.cpu_devices``), the count its workers are started with."""
+    return len(jax.devices("cpu"))
+
+
+@contextlib.contextmanager
+def _environ(**values):
+    """``os.environ`` with ``values`` while the block runs (what spawned workers inherit), restored after."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _worker_group(group, cache: str | None):
@@ -48,7 +72,8 @@ def process(groups, workers: int | None = None) -> Iterator[list]:
     if not groups:
         return
     n = max(1, min(int(workers or os.cpu_count() or 1), len(groups)))
-    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with _environ(**{cpu_devices.ENV: str(cpu_device_count())}), \
+            ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
         pending = {pool.submit(_worker_group, g, compilation_cache_dir()) for g in groups}
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -67,7 +92,8 @@ def ray_tasks(groups, workers: int | None = None, address: str | None = None) ->
     started = not ray.is_initialized()
     if started:
         path = os.pathsep.join(p for p in (_ROOT, os.environ.get("PYTHONPATH")) if p)
-        env = {"PYTHONPATH": path, compile_cache.ENV: compilation_cache_dir() or ""}
+        env = {"PYTHONPATH": path, compile_cache.ENV: compilation_cache_dir() or "",
+               cpu_devices.ENV: str(cpu_device_count())}
         kw = dict(num_cpus=int(workers)) if workers and address is None else {}
         ray.init(address=address, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env}, **kw)
     try:
@@ -97,4 +123,4 @@ def execute(groups, executor: str = "local", workers: int | None = None, address
     raise ValueError(f"unknown executor {executor!r}; expected one of {', '.join(EXECUTORS)}")
 
 
-__all__ = ["EXECUTORS", "compilation_cache_dir", "execute", "local", "process", "ray_tasks"]
+__all__ = ["EXECUTORS", "compilation_cache_dir", "cpu_device_count", "execute", "local", "process", "ray_tasks"]
