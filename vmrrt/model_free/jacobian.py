@@ -319,8 +319,7 @@ def _masked_median(x: jax.Array, mask: jax.Array, squared: bool = False) -> jax.
     """
     K = x.shape[-1]
     n = mask.sum(-1)
-    # Materialised first: fused into the K compares, the producer of x would run K times.
-    x = jax.lax.optimization_barrier(jnp.where(mask, x, jnp.inf))
+    x = jnp.where(mask, x, jnp.inf)
     rank = sum((x[..., j, None] < x).astype(jnp.int32) for j in range(K))  # (..., K)
     lo = jnp.maximum((n - 1) // 2, 0)[..., None]
     hi = (n // 2)[..., None]
@@ -340,9 +339,7 @@ def _residuals(X: jax.Array, ypt: jax.Array, theta: jax.Array, squared: bool = F
     followed by the transposes it needs.
     """
     m = X.shape[-1]
-    # θ component-major and materialised, (m, 2, ..., npts): each term reads a contiguous block
-    # (1.1x the whole estimate on this CPU against strided reads of θ's minor axes).
-    tc = jax.lax.optimization_barrier(jnp.moveaxis(theta, (-2, -1), (0, 1)))
+    tc = jnp.moveaxis(theta, (-2, -1), (0, 1))  # θ component-major, (m, 2, ..., npts)
     du = sum(X[..., i] * tc[i, 0, ..., None] for i in range(m)) - ypt[..., 0]
     dv = sum(X[..., i] * tc[i, 1, ..., None] for i in range(m)) - ypt[..., 1]
     d2 = du * du + dv * dv
