@@ -22,8 +22,9 @@ from vmrrt.model_free.planner.path import path_nodes
 from vmrrt.model_free.planner.proposals import argmin_filled
 from vmrrt.model_free.planner.state import CUT_Q, PlannerState, Stat, Status
 from vmrrt.model_free.teach import teach_consensus
-from vmrrt.model_free.planner.finish import finish_paths
+from vmrrt.model_free.planner.finish import WINDOW, edge_slots, finish_paths, shortcut_one, usable_edges
 from vmrrt.model_free.planner.smooth import path_length
+from vmrrt.model_free.validity import Thresholds, check_edge
 from vmrrt.types import Spec
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -280,6 +281,76 @@ def test_smoothing_shortens_and_keeps_every_margin(pinhole):
     far[:, 0::2] += 700.0  # every target point outside the image
     with pytest.raises(RuntimeError, match="fails its own check"):
         finish_paths(problem.spec, st, [(q, far, Js)])
+
+
+def _shortest_over_checked_edges(spec, q, y, J, th, shortcut_max, L, pairs=None):
+    """Reference shortcut: the pairs (i, j) within WINDOW that are the path's own edges or within shortcut_max
+    (or only ``pairs``) all checked (one batched call), the shortest path over those that pass by dynamic
+    programming; returns (kept waypoints, the checked pairs' validity {(i, j): bool})."""
+    K = len(q)
+    cand = [(j - w, j) for j in range(1, K) for w in range(1, WINDOW + 1)
+            if j - w >= 0 and (w == 1 or np.linalg.norm(q[j] - q[j - w]) <= shortcut_max)
+            and (pairs is None or (j - w, j) in pairs)]
+    i, j = (jnp.asarray([e[n] for e in cand]) for n in (0, 1))
+    qj, yj, Jj = (jnp.asarray(x) for x in (q, y, J))
+    ok = np.asarray(jax.vmap(lambda a, b: check_edge(spec, qj[a], yj[a], Jj[a], qj[b], yj[b], Jj[b], th, L, True).valid)(i, j))
+    valid = dict(zip(cand, ok.tolist()))
+    cost, prev = [0.0] + [np.inf] * (K - 1), [-1] * K
+    for (a, b), good in valid.items():  # in order of b, then of the window
+        length = float(np.linalg.norm(q[b] - q[a]))
+        if good and cost[a] + length < cost[b]:
+            cost[b], prev[b] = cost[a] + length, a
+    keep, node = {0}, K - 1
+    while node > 0:
+        keep.add(node)
+        node = prev[node]
+    return sorted(keep), valid
+
+
+def _shortcut(spec, q, y, J, th, st):
+    K, Kb = len(q), max(16, 1 << (len(q) - 1).bit_length())
+    pad = lambda a: jnp.asarray(np.concatenate([a, np.repeat(a[-1:], Kb - K, 0)]))  # noqa: E731
+    keep, n = shortcut_one(spec, pad(q), pad(y), pad(J), jnp.int32(K), th, jnp.float32(st.shortcut_max), st.L, True)
+    kept = np.nonzero(np.asarray(keep))[0].tolist()
+    assert int(n) == len(kept)
+    return kept
+
+
+def test_the_shortcut_checks_only_its_candidate_edges_and_finds_the_shortest_path(pinhole):
+    st = PlannerSettings()
+    th = Thresholds(jnp.float32(st.margin_px), jnp.float32(st.margin_rad), jnp.float32(st.min_singular), jnp.int32(3))
+    # raw flagship paths (neither shortcut nor smoothed): the shortest path equals the reference's; and at a
+    # 40 px margin, where some candidate edges fail, exactly the candidates that pass are usable
+    scene = vmrrt.load_scene(FLAGSHIP)
+    strict = Thresholds(jnp.float32(40.0), th.margin_rad, th.min_singular, th.min_obstacle)
+    for seed in (0, 1):
+        raw = vmrrt.plan(scene, seed=seed, outlier_ratio=0.2, noise_px=0.5, settings=st.replace(shortcut=False, smooth=False))
+        assert raw.solved
+        want, _ = _shortest_over_checked_edges(scene.spec, raw.q, raw.y, raw.J, th, st.shortcut_max, st.L)
+        assert _shortcut(scene.spec, raw.q, raw.y, raw.J, th, st) == want
+        K = raw.waypoints
+        Kb = max(16, 1 << (K - 1).bit_length())
+        pad = lambda a: jnp.asarray(np.concatenate([a, np.repeat(a[-1:], Kb - K, 0)]))  # noqa: E731,B023
+        usable, _ = usable_edges(scene.spec, pad(raw.q), pad(raw.y), pad(raw.J), jnp.int32(K), strict,
+                                 jnp.float32(st.shortcut_max), st.L, WINDOW)
+        _, valid = _shortest_over_checked_edges(scene.spec, raw.q, raw.y, raw.J, strict, st.shortcut_max, st.L)
+        assert 0 < sum(valid.values()) < len(valid), "some candidates pass the strict check and some fail"
+        got = {(i, i + w + 1) for i, w in zip(*np.nonzero(np.asarray(usable)))}
+        assert got == {e for e, ok in valid.items() if ok}
+    # a dense zig-zag: every pair within the window is a candidate, more than edge_slots; those past the
+    # slots (the longest windows) count as failing, so the result is the reference over the checked pairs
+    problem, _ = pinhole
+    t = np.linspace(0.0, 1.0, 16)[:, None]
+    q = (problem.start_q * (1 - t) + (problem.start_q + 0.1) * t).astype(np.float32)
+    q[:, 2] += 0.05 * t[:, 0] ** 2  # bent, so that no three waypoints are collinear (no ties between paths)
+    q[1::2, 1] += 0.004 * (1 + t[1::2, 0]) ** 2  # and a zig-zag of growing corners
+    y = np.asarray(pinhole_observer(jax.random.key(0), jnp.asarray(q)))
+    Jq = np.asarray(jax.vmap(jax.jacfwd(lambda a: pinhole_observer(jax.random.key(0), a[None])[0]))(jnp.asarray(q)))
+    pairs = sorted(((i, i + w) for w in range(1, WINDOW + 1) for i in range(16 - w)), key=lambda e: (e[1] - e[0], e[0]))
+    assert len(pairs) > edge_slots(16, WINDOW)
+    want, _ = _shortest_over_checked_edges(problem.spec, q, y, Jq, th, st.shortcut_max, st.L,
+                                           pairs=set(pairs[: edge_slots(16, WINDOW)]))
+    assert _shortcut(problem.spec, q, y, Jq, th, st) == want and len(want) < 16
 
 
 def test_teaching_survives_three_corrupted_readings_of_five():

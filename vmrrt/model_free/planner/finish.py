@@ -7,8 +7,9 @@ Two jitted calls finish ``chunk`` paths at once (``vmap`` over paths; a batch of
 1. **shortcut** (on ``slots(K)`` waypoint slots): every edge ``(i, j)`` with ``0 < j - i <= WINDOW``
    and, beyond the path's own edges, at most ``shortcut_max`` long in joint space (the edge check
    predicts readings with the end points' Jacobians, which hold over short edges only) is checked
-   at ``L`` points; the shortest path over the edges that pass (dynamic programming on the waypoint
-   order) is kept;
+   at ``L`` points (only those edges: at most ``edge_slots`` of them, the path's own first, then by
+   window; about a fifth of the ``Kb × W`` pairs qualify); the shortest path over the edges that pass
+   (dynamic programming on the waypoint order) is kept;
 2. **smoothing** (``settings.smooth``; on ``slots(K')`` slots of the shortcut path's K' waypoints:
    the descent's cost grows faster than linearly with the slots, so sizing it to the shorter path
    halves it): ``vmrrt.model_free.planner.smooth``'s optax descent; the result is re-checked at
@@ -41,6 +42,12 @@ def finish_chunk() -> int:
     return CPU_CHUNK if jax.default_backend() == "cpu" else ACCELERATOR_CHUNK
 
 
+def edge_slots(Kb: int, W: int) -> int:
+    """Edges the shortcut of a path on ``Kb`` waypoint slots checks at most: three times its waypoints (its own
+    ``Kb - 1`` edges and the shortcuts within ``shortcut_max``: on 64 flagship paths at most 2.3 a waypoint slot), at most ``Kb W``."""
+    return min(3 * Kb, Kb * W)
+
+
 def slots(K: int) -> int:
     """Waypoint slots for a path of K waypoints: the power of two at or above K, at least ``MIN_SLOTS``."""
     return max(MIN_SLOTS, 1 << (max(K, 1) - 1).bit_length())
@@ -53,16 +60,32 @@ def _edges(spec: Spec, q, y, J, a, b, th: Thresholds, L: int):
     return jax.tree.map(lambda v: v.reshape(a.shape), ev)
 
 
+def usable_edges(spec: Spec, q, y, J, K, th: Thresholds, shortcut_max, L: int, W: int):
+    """Which edges ``(i, i + w)`` (w = 1 .. W) of a path of ``K`` waypoints (on ``Kb`` slots) the shortcut may
+    take: a candidate (the path's own edge, or at most ``shortcut_max`` long) among the first ``edge_slots``
+    candidates that passes its check at ``L`` points. Returns (usable (Kb, W) bool, length (Kb, W))."""
+    Kb = q.shape[0]
+    i = jnp.arange(Kb)[:, None]
+    j = i + jnp.arange(1, W + 1)[None]  # (Kb, W)
+    jc = jnp.minimum(j, Kb - 1)
+    length = jnp.linalg.norm(q[jc] - q[i], axis=-1)
+    candidate = (j < K) & ((j == i + 1) | (length <= shortcut_max))
+    # only candidates are checked: the first E of them in window order (the path's own edges first, then
+    # the shortest shortcuts), E = edge_slots(Kb, W); a candidate beyond them counts as failing
+    E = edge_slots(Kb, W)
+    sel = jnp.nonzero(candidate.T.reshape(-1), size=E, fill_value=Kb * W)[0]  # (E,) flat (window, waypoint)
+    live = sel < Kb * W
+    sw, si = jnp.minimum(sel, Kb * W - 1) // Kb, jnp.minimum(sel, Kb * W - 1) % Kb
+    ev = _edges(spec, q, y, J, si, jc[si, sw], th, L)
+    usable = jnp.zeros((Kb, W), bool).at[jnp.where(live, si, Kb), sw].set(ev.valid, mode="drop")
+    return usable, length
+
+
 def shortcut_one(spec: Spec, q, y, J, K, th: Thresholds, shortcut_max, L: int, enabled: bool):
     """The shortest sub-path over edges that pass; returns (keep (Kb,) bool, kept K)."""
     Kb = q.shape[0]
     W = WINDOW if enabled else 1
-    i = jnp.arange(Kb)[:, None]
-    j = i + jnp.arange(1, W + 1)[None]  # (Kb, W)
-    jc = jnp.minimum(j, Kb - 1)
-    ev = _edges(spec, q, y, J, jnp.broadcast_to(i, j.shape), jc, th, L)
-    length = jnp.linalg.norm(q[jc] - q[i], axis=-1)
-    usable = (j < K) & ((j == i + 1) | (length <= shortcut_max)) & ev.valid
+    usable, length = usable_edges(spec, q, y, J, K, th, shortcut_max, L, W)
 
     def step(jj, c):
         cost, prev = c
@@ -191,4 +214,4 @@ def finish_paths(spec: Spec, st: PlannerSettings, paths: list[tuple[np.ndarray, 
     return result
 
 
-__all__ = ["finish_paths", "shortcut_one", "slots", "WINDOW", "MIN_SLOTS", "finish_chunk"]
+__all__ = ["finish_paths", "shortcut_one", "usable_edges", "edge_slots", "slots", "WINDOW", "MIN_SLOTS", "finish_chunk"]
