@@ -24,6 +24,7 @@ import os
 import pathlib
 import pickle
 import tempfile
+import threading
 import warnings
 
 import jax
@@ -84,6 +85,7 @@ def exported_jit(fun=None, *, static_argnums: tuple[int, ...] = (), donate_argnu
     jitted = jax.jit(fun, static_argnums=static_argnums, donate_argnums=donate_argnums)
     name = f"{fun.__module__}.{fun.__qualname__}"
     loaded: dict[str, tuple] = {}  # file key -> (jitted program of the flat arguments, output tree)
+    lock = threading.Lock()  # callers on several threads (a batch's device threads) trace or read a program once
 
     @functools.wraps(fun)
     def call(*args):
@@ -106,9 +108,10 @@ def exported_jit(fun=None, *, static_argnums: tuple[int, ...] = (), donate_argnu
         sig = (name, static, structures, tuple(map(repr, map(_shape_dtype, leaves))), jax.__version__,
                jax.default_backend(), jax.devices()[0].device_kind, source_hash())
         key = hashlib.sha256(repr(sig).encode()).hexdigest()[:32]
-        if key not in loaded:
-            loaded[key] = _load_or_export(folder / "exported" / f"{fun.__name__}-{key}", fun, args, dynamic,
-                                          trees, leaves, donate_argnums)
+        with lock:
+            if key not in loaded:
+                loaded[key] = _load_or_export(folder / "exported" / f"{fun.__name__}-{key}", fun, args, dynamic,
+                                              trees, leaves, donate_argnums)
         program, out_tree = loaded[key]
         if program is None:
             return jitted(*args)

@@ -2,7 +2,14 @@
 
 ``S`` slots (a power of two, at most ``max_slots``: by default ``CPU_SLOTS`` per device on a CPU,
 which vmrrt splits into one JAX device per core (``vmrrt.cpu_devices``), since more slots on a device
-only queue on its cores and turn the round's branches into selects; ``ACCELERATOR_SLOTS`` elsewhere) hold one plan each; one slot runs without ``vmap``, so its branches stay branches. One compiled call runs
+only queue on its cores and turn the round's branches into selects; ``ACCELERATOR_SLOTS`` elsewhere) hold one plan each.
+
+One slot a device (a CPU's default) runs no batch program: a thread per device plans the next waiting
+problem as a single plan does (``loop.jit_plan`` on that device; ``_device_threads``), so a device whose
+plans ran short takes the next problem instead of waiting for the others (2 CPU devices: 5.5-6.6 plans/s
+against 4.6-4.8 in ``_plans``' one slot a device, 64 flagship problems at 20 %, alternating runs).
+
+Otherwise one compiled call runs
 rounds of every running slot (a finished slot keeps its state) until every problem has finished:
 the problems' initial states wait in one device buffer, and after a round the finished slots write
 their final states into their problems' rows of it and take the next waiting problems (as batched
@@ -23,6 +30,7 @@ slot or row axis.
 from __future__ import annotations
 
 import functools
+import threading
 import time
 
 import jax
@@ -219,6 +227,38 @@ def take_rows(states: PlannerState, idx) -> PlannerState:
     return jax.tree.map(take, states)
 
 
+def _device_threads(spec: Spec, st: PlannerSettings, states: PlannerState, n: int, pvec, observer,
+                    devices) -> list[PlannerState]:
+    """One slot a device: a thread per device plans the next waiting problem as a single plan does
+    (``loop.jit_plan``, on that device), so a device that is done takes the next problem wherever the others
+    stand (the slots of ``_plans`` keep their rows: a device whose plans ran short would wait for the others).
+    Returns every problem's final state, fetched (without the memory), in order."""
+    out: list = [None] * n
+    nxt, failed, lock = [0], [], threading.Lock()
+
+    def work(device):
+        try:
+            p, o = jax.device_put((pvec, observer), device)
+            while True:
+                with lock:
+                    i, nxt[0] = nxt[0], nxt[0] + 1
+                if i >= n or failed:
+                    return
+                final = jit_plan(spec, st, jax.device_put(take_rows(states, i), device), p, o)
+                out[i] = jax.device_get(final.replace(my=None, mv=None, free=None, node_of=None))
+        except BaseException as e:  # noqa: BLE001 - re-raised by the caller
+            failed.append(e)
+
+    threads = [threading.Thread(target=work, args=(d,), name=f"vmrrt-plan-{d.id}") for d in devices]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if failed:
+        raise failed[0]
+    return out
+
+
 def run_batch(observer, spec: Spec, states: PlannerState, st: PlannerSettings, max_slots: int | None = None,
               shard: bool = True) -> tuple[list[PlannerState], dict]:
     """Every problem's final state (fetched, in order) and timings (s): compile, device, wall.
@@ -234,6 +274,11 @@ def run_batch(observer, spec: Spec, states: PlannerState, st: PlannerSettings, m
     t0 = time.perf_counter()
     mesh = _mesh(S, shard)
     D = mesh.size
+    if S == D:  # one slot a device (a CPU's default): single plans on device threads
+        out = _device_threads(spec, cst, states, n, pvec, obs, list(mesh.devices.flat))
+        wall = time.perf_counter() - t0
+        compile_s = compile_seconds() - c0
+        return out, dict(compile_s=compile_s, device_s=wall - compile_s, wall_s=wall, slots=S)
     # a power of two at or above n and the slots (so a multiple of the slots and of the devices): the number of
     # problems within a bucket compiles nothing new; padding rows are finished already
     rows = max(S, 1 << (n - 1).bit_length())
