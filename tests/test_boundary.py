@@ -16,7 +16,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 MODEL_FREE = ROOT / "vmrrt" / "model_free"
 FORBIDDEN = ("mujoco", "vmrrt.world", "vmrrt.app")
 ALLOWED_TOP = {"jax", "numpy", "optax", "vmrrt", "__future__", "bisect", "collections", "dataclasses", "enum",
-               "functools", "itertools", "json", "math", "os", "time", "typing", "warnings"}
+               "functools", "itertools", "json", "math", "os", "threading", "time", "typing", "warnings"}
 # Every name the public API had before the two sides became folders; new names may be added.
 API = {"Observation", "Reason", "Spec", "Scene", "SceneError", "load_scene", "World", "Memory", "Estimate",
        "estimate_jacobians", "broyden", "explore", "check_points", "check_edges", "Plan", "PlannerSettings", "plan",

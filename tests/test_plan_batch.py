@@ -89,19 +89,21 @@ obs = world_for(scene, 0.5, 0.2).observer()
 problems = [plan_problem(scene, obs, seed, st) for seed in range(8)]
 a = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=True)  # one slot on each of 4 devices
 again = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=4, shard=True)
+alone = plan_batch_with(obs, scene.spec, problems, settings=st, max_slots=1)  # one slot on the first device
 same = lambda x, y: (x.rounds == y.rounds and np.array_equal(x.q, y.q) and  # noqa: E731
                      np.array_equal(x.trees["start"]["q"], y.trees["start"]["q"]) and np.array_equal(x.trees["goal"]["J"], y.trees["goal"]["J"]))
 grader = vmrrt.World(scene)
 print(json.dumps(dict(repeats=all(same(x, y) for x, y in zip(a, again)), sharded_solved=[x.solved for x in a],
+                      one_device=all(same(x, y) for x, y in zip(a, alone)),
                       violations=[len(path_violations(grader, x.q, 20)) if x.solved else -1 for x in a],
                       rounds=[x.rounds for x in a])))
 """
 
 
-def test_the_sharded_batch_on_4_cpu_devices_plans_every_problem_and_repeats_itself():
-    """The slot axis over 4 (fake CPU) devices: every plan solved and clean in ground truth, the same call
-    twice identical. (Bit-identity with the one-device batch is not reached: XLA's CPU programs for 4
-    devices and for one round differently, and the plans part after a few rounds.)"""
+def test_the_sharded_batch_on_4_cpu_devices_plans_every_problem_and_equals_one_device():
+    """One slot on each of 4 (fake CPU) devices: every plan solved and clean in ground truth, the same call
+    twice identical, and identical to the batch in one slot on one device (each device thread runs the
+    single plan's program, whichever device takes a problem)."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     r = subprocess.run([sys.executable, "-c", SHARDED, FLAGSHIP], capture_output=True, text=True, env=env,
@@ -109,6 +111,18 @@ def test_the_sharded_batch_on_4_cpu_devices_plans_every_problem_and_repeats_itse
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     print("sharded batch on 4 CPU devices:", out)
-    assert out["repeats"], out
+    assert out["repeats"] and out["one_device"], out
     assert all(out["sharded_solved"]), out
     assert out["violations"] == [0] * 8, out
+
+
+def test_a_device_thread_that_fails_raises_in_the_caller(monkeypatch):
+    """One slot a device plans on device threads: an error in one reaches the caller (no plan goes missing)."""
+    from vmrrt.model_free.planner import batch
+
+    def broken(*args):
+        raise RuntimeError("the device program failed")
+
+    monkeypatch.setattr(batch, "jit_plan", broken)
+    with pytest.raises(RuntimeError, match="the device program failed"):
+        vmrrt.plan_batch(vmrrt.load_scene(FLAGSHIP), seeds=range(3), settings=ST, max_slots=1)

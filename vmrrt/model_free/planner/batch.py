@@ -235,6 +235,12 @@ def _device_threads(spec: Spec, st: PlannerSettings, states: PlannerState, n: in
     Returns every problem's final state, fetched (without the memory), in order."""
     out: list = [None] * n
     nxt, failed, lock = [0], [], threading.Lock()
+    leaves, tree = jax.tree.flatten(states)
+    keyed = [jnp.issubdtype(a.dtype, jax.dtypes.prng_key) for a in leaves]
+    data = [np.asarray(jax.random.key_data(a) if k else a) for a, k in zip(leaves, keyed)]  # fetched once
+
+    def row(i):  # the i-th problem's initial state (host leaves, the PRNG key a typed key again)
+        return jax.tree.unflatten(tree, [jax.random.wrap_key_data(d[i]) if k else d[i] for d, k in zip(data, keyed)])
 
     def work(device):
         try:
@@ -244,7 +250,7 @@ def _device_threads(spec: Spec, st: PlannerSettings, states: PlannerState, n: in
                     i, nxt[0] = nxt[0], nxt[0] + 1
                 if i >= n or failed:
                     return
-                final = jit_plan(spec, st, jax.device_put(take_rows(states, i), device), p, o)
+                final = jit_plan(spec, st, jax.device_put(row(i), device), p, o)
                 out[i] = jax.device_get(final.replace(my=None, mv=None, free=None, node_of=None))
         except BaseException as e:  # noqa: BLE001 - re-raised by the caller
             failed.append(e)
