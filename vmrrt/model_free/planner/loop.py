@@ -122,11 +122,8 @@ def initial_states(spec: Spec, problems, settings: PlannerSettings, chunk: int =
     kd = np.stack(k_init + [k_init[-1]] * pad)
     fit = (2 * st.k, st.estimator, st.n_subsets, st.n_iter, float(st.fit_radius))
     args = [padded(a) for a in (mq, my, mv, count, ends_q, ends_y0)] + [kd]  # padded once, sliced per call
-    J_ends, y_pred = [], []
-    for c in range(0, n + pad, chunk):
-        est = _root_fits(spec, fit, *(a[c:c + chunk] for a in args))
-        J_ends.append(np.asarray(est[0])), y_pred.append(np.asarray(est[1]))
-    J_ends, y_pred = np.concatenate(J_ends)[:n], np.concatenate(y_pred)[:n]
+    fits = jax.device_get([_root_fits(spec, fit, *(a[c:c + chunk] for a in args)) for c in range(0, n + pad, chunk)])
+    J_ends, y_pred = (np.concatenate([f[i] for f in fits])[:n] for i in (0, 1))
     # obstacle readings at the goal: the consensus of the readings taken there (teaching), else the fit
     ends_y = ends_y0.copy()
     ends_y[:, 1, spec.ns:] = y_pred[:, 1, spec.ns:]
@@ -198,13 +195,14 @@ def _root_fits(spec: Spec, fit: tuple, mq, my, mv, count, ends_q, ends_y, key_da
 
 
 def _checked(spec: Spec, q, y, rows: int, J=None, **margins):
-    """``check_points`` over the rows of q (R, nq), y (R, ny) in calls of ``rows`` rows (the last padded); fetched."""
+    """``check_points`` over the rows of q (R, nq), y (R, ny) in calls of ``rows`` rows (the last padded); fetched
+    (every call dispatched first, then all fetched at once: no wait for the device between calls)."""
     R = q.shape[0]
     out = []
     for c in range(0, R, rows):
         idx = np.minimum(np.arange(c, c + rows), R - 1)
-        out.append(jax.device_get(check_points(spec, q[idx], y[idx], J=None if J is None else J[idx], **margins)))
-    return jax.tree.map(lambda *a: np.concatenate(a)[:R], *out)
+        out.append(check_points(spec, q[idx], y[idx], J=None if J is None else J[idx], **margins))
+    return jax.tree.map(lambda *a: np.concatenate(a)[:R], *jax.device_get(out))
 
 
 ROUND_FIELDS = ("batch", "fit_slots", "connect_slots", "connect_fit_slots", "connect_steps", "k", "estimator", "n_subsets",
