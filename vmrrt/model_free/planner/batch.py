@@ -234,7 +234,7 @@ def _device_threads(spec: Spec, st: PlannerSettings, states: PlannerState, n: in
     stand (the slots of ``_plans`` keep their rows: a device whose plans ran short would wait for the others).
     Returns every problem's final state, fetched (without the memory), in order."""
     out: list = [None] * n
-    nxt, failed, lock = [0], [], threading.Lock()
+    nxt, failed, lock, stop = [0], [], threading.Lock(), threading.Event()
     leaves, tree = jax.tree.flatten(states)
     keyed = [jnp.issubdtype(a.dtype, jax.dtypes.prng_key) for a in leaves]
     data = [np.asarray(jax.random.key_data(a) if k else a) for a, k in zip(leaves, keyed)]  # fetched once
@@ -248,18 +248,25 @@ def _device_threads(spec: Spec, st: PlannerSettings, states: PlannerState, n: in
             while True:
                 with lock:
                     i, nxt[0] = nxt[0], nxt[0] + 1
-                if i >= n or failed:
+                if i >= n or stop.is_set():
                     return
                 final = jit_plan(spec, st, jax.device_put(row(i), device), p, o)
                 out[i] = jax.device_get(final.replace(my=None, mv=None, free=None, node_of=None))
         except BaseException as e:  # noqa: BLE001 - re-raised by the caller
             failed.append(e)
+            stop.set()
 
-    threads = [threading.Thread(target=work, args=(d,), name=f"vmrrt-plan-{d.id}") for d in devices]
+    threads = [threading.Thread(target=work, args=(d,), name=f"vmrrt-plan-{d.id}", daemon=True) for d in devices]
     for t in threads:
         t.start()
-    for t in threads:
-        t.join()
+    try:
+        for t in threads:
+            t.join()
+    except BaseException:  # an interrupt (Ctrl-C): the threads stop after the plan they are on
+        stop.set()
+        for t in threads:
+            t.join()
+        raise
     if failed:
         raise failed[0]
     return out
