@@ -256,12 +256,13 @@ def _device_threads(spec: Spec, st: PlannerSettings, states: PlannerState, n: in
             failed.append(e)
             stop.set()
 
-    threads = [threading.Thread(target=work, args=(d,), name=f"vmrrt-plan-{d.id}", daemon=True) for d in devices]
+    threads = [threading.Thread(target=work, args=(d,), name=f"vmrrt-plan-{d.id}") for d in devices]
     for t in threads:
         t.start()
     try:
         for t in threads:
-            t.join()
+            while t.is_alive():  # woken now and then: a signal that the OS gave another thread is handled here
+                t.join(0.1)
     except BaseException:  # an interrupt (Ctrl-C): the threads stop after the plan they are on
         stop.set()
         for t in threads:
