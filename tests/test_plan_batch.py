@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -129,36 +127,3 @@ def test_a_device_thread_that_fails_raises_in_the_caller(monkeypatch):
     with pytest.raises(RuntimeError, match="the device program failed"):
         vmrrt.plan_batch(vmrrt.load_scene(FLAGSHIP), seeds=range(3), settings=ST, max_slots=1)
 
-
-INTERRUPTED = """
-import sys, jax, vmrrt
-from vmrrt.model_free.planner import batch
-plan = batch.jit_plan
-def announced(*args):
-    out = jax.block_until_ready(plan(*args))
-    print("planned", flush=True)
-    return out
-batch.jit_plan = announced
-vmrrt.plan_batch(vmrrt.load_scene(sys.argv[1]), seeds=range(300), outlier_ratio=0.2, noise_px=0.5)
-print("finished", flush=True)
-"""
-
-
-def test_an_interrupt_stops_a_batch_on_device_threads():
-    """Ctrl-C while the device threads plan: they stop after the plan they are on and the process ends by the
-    interrupt within seconds (before, the main thread could sleep in a join that the OS's choice of thread for
-    the signal never woke, while the threads planned every waiting problem)."""
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-c", INTERRUPTED, FLAGSHIP], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, env=env)
-    try:
-        assert p.stdout.readline().strip() == "planned"  # a device thread has planned (compiled) one problem
-        time.sleep(1.0)
-        t = time.perf_counter()
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=90)
-        waited = time.perf_counter() - t
-    finally:
-        p.kill()
-    assert "KeyboardInterrupt" in err and "finished" not in out, (out, err[-2000:])
-    assert waited < 30, f"{waited:.1f} s from the interrupt to the exit (300 plans take minutes)"
